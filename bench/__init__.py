@@ -1,0 +1,1 @@
+"""sparseworld.bench: latency and memory benchmarks in the layout of the paper's efficiency table."""

@@ -1,0 +1,1 @@
+"""sparseworld.export: per-stage ONNX export, the manifest and the validation ladder."""

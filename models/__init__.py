@@ -1,0 +1,1 @@
+"""sparseworld.models: the PyTorch stages (baseline head, Sparse Dreamer step, FMP, refiners)."""
