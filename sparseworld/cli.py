@@ -1,0 +1,185 @@
+"""The ``sparseworld`` command: data, train, export, run, eval, bench, demo.
+
+Each subcommand imports what it needs when it runs, so ``sparseworld --help`` and the
+torch-free subcommands work on a runtime-only install.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from sparseworld import __version__
+from sparseworld.runtime.errors import SparseWorldError
+
+
+
+def shipped_scenes() -> Path:
+    """The shipped real scenes: $SPARSEWORLD_SCENES, else ``../shared/data/scenarios`` of the checkout."""
+    env = os.environ.get("SPARSEWORLD_SCENES")
+    if env:
+        return Path(env)
+    for root in (Path(__file__).resolve().parent.parent, Path.cwd()):
+        if (root.parent / "shared" / "data" / "scenarios").is_dir():
+            return root.parent / "shared" / "data" / "scenarios"
+    return Path("../shared/data/scenarios")
+
+
+_EPILOG = """\
+typical flow:
+  sparseworld data check DIR          validate ScenarioNet scenes, print a summary table
+  sparseworld data sumo --out DIR     generate training scenes with the SUMO simulator
+  sparseworld train ...               train the stages (PyTorch)
+  sparseworld export ...              export each stage to ONNX with a manifest
+  sparseworld run ...                 stream scenes through the torch-free runtime
+  sparseworld eval ...                the paper's result tables on real scenes
+  sparseworld bench ...               the paper's efficiency table, measured here
+"""
+
+
+def _add_data(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("data", help="check, generate and look at scenes",
+                       description="Scenes in the ScenarioNet format: validate them, generate more "
+                                   "with SUMO, draw a frame.")
+    dsub = p.add_subparsers(dest="data_command", metavar="{check,sumo,show}", required=True)
+
+    c = dsub.add_parser("check", help="load every scene of the folders and print a summary table",
+                        description="Load every *.pkl scene of each folder with the restricted unpickler, "
+                                    "validate it, build its 2 Hz keyframes, and print one row per scene "
+                                    "(duration, keyframes, agents by class, map features by class, "
+                                    "instances per frame in range). Exits 1 if any scene is invalid.")
+    c.add_argument("folders", nargs="+", type=Path, help="folders of ScenarioNet *.pkl scenes")
+    c.add_argument("--quiet", action="store_true", help="print only the totals and the errors")
+    c.set_defaults(func=_cmd_data_check)
+
+    s = dsub.add_parser("sumo", help="generate ScenarioNet scenes with the SUMO traffic simulator",
+                        description="Generate urban grid and arterial scenes with SUMO (several lanes, "
+                                    "traffic lights, crosswalks, pedestrians; an ego that turns left, right "
+                                    "or goes straight). Seeded: the same seed writes the same files. "
+                                    "Needs: pip install 'sparseworld[sumo]'.")
+    s.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    s.add_argument("--scenes", type=int, default=20, help="number of scenes (default 20)")
+    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.set_defaults(func=_cmd_data_sumo)
+
+    v = dsub.add_parser("show", help="draw one frame of a scene as a bird's-eye-view PNG",
+                        description="Build the ego-frame observation of one keyframe and draw it "
+                                    "(map elements, agent boxes, ego and its 3 s future). "
+                                    "Needs: pip install 'sparseworld[viz]'.")
+    v.add_argument("scene", type=Path, help="a ScenarioNet *.pkl scene")
+    v.add_argument("--time", type=float, default=None, help="seconds into the scene (default: the middle)")
+    v.add_argument("--noise", choices=("oracle", "camera"), default="oracle",
+                   help="perception stand-in: exact boxes, or camera-like noise (default oracle)")
+    v.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    v.add_argument("--out", type=Path, default=Path("frame.png"), help="PNG path (default frame.png)")
+    v.set_defaults(func=_cmd_data_show)
+
+
+def _cmd_data_check(args: argparse.Namespace) -> int:
+    from sparseworld.datacheck import check_folders
+    return check_folders(args.folders, quiet=args.quiet)
+
+
+def _cmd_data_sumo(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from sparseworld.sumo import generate_scenes
+    if args.scenes < 1:
+        raise SystemExit("sparseworld data sumo: --scenes must be at least 1")
+    with tqdm(total=args.scenes, desc="sumo scenes", unit="scene") as bar:
+        files = generate_scenes(args.out, args.scenes, args.seed, progress=bar.update)
+    print(f"wrote {len(files)} scenes to {args.out}")
+    return 0
+
+
+def _cmd_data_show(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from sparseworld.bev import draw_frame
+    from sparseworld.runtime.frames import build_frame, keyframe_steps
+    from sparseworld.runtime.noise import NoiseConfig
+    from sparseworld.runtime.scenes import load_scene
+    scene = load_scene(args.scene)
+    steps = keyframe_steps(scene)
+    if args.time is None:
+        step = int(steps[len(steps) // 2])
+    else:
+        step = int(steps[np.argmin(np.abs(scene.ts[steps] - args.time))])
+    noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
+    path = draw_frame(build_frame(scene, step, noise=noise), args.out)
+    print(f"wrote {path}")
+    return 0
+
+
+# Subcommands delivered by later work: (name, one-line help, what it will do).
+_PLANNED = {
+    "train": ("train the PyTorch stages on real and SUMO scenes",
+              "Staged training (baseline head, world model, refiners with the Safety-Critical Loss) "
+              "into a safetensors checkpoint."),
+    "export": ("export each stage to ONNX with a manifest and a validation ladder",
+               "One ONNX graph per stage plus manifest.json; parity of onnxruntime against PyTorch "
+               "per stage, over a 4-step rollout, and on decisions."),
+    "run": ("stream scenes through the torch-free runtime",
+            "Frames of every scene through the exported stages, Adaptive Trajectory Selection, "
+            "results as JSONL and bird's-eye-view pictures."),
+    "eval": ("the paper's result tables (forecasting, motion, planning) on real scenes",
+             "Forecast mAP / map AP per horizon, minADE/minFDE/miss rate/EPA, L2 and collision rates, "
+             "for the reference methods and the trained model."),
+    "bench": ("the paper's efficiency table, measured on this machine",
+              "Latency (p50/p90/p99) and memory of the baseline head, the 4-frame generation, the "
+              "refiners and trajectory selection, side by side with PyTorch."),
+    "demo": ("the main job: summarise the shipped scenes (later: export and run the shipped model)",
+             "Checks every shipped scene folder and prints their summary tables."),
+}
+
+
+def _cmd_planned(args: argparse.Namespace) -> int:
+    print(f"sparseworld {args.command}: not available in this version yet ({_PLANNED[args.command][1]})",
+          file=sys.stderr)
+    return 2
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from sparseworld.datacheck import check_folders
+    root = shipped_scenes()
+    folders = [args.scenes] if args.scenes else sorted({p.parent for p in root.glob("**/*.pkl")})
+    if not folders:
+        raise SystemExit(f"sparseworld demo: no shipped scenes under {root}; pass --scenes DIR")
+    return check_folders(folders)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sparseworld", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_EPILOG,
+        description="SparseWorld: a sparse world model for end-to-end driving, exported and run "
+                    "without PyTorch.")
+    parser.add_argument("--version", action="version", version=f"sparseworld {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_data(sub)
+    for name, (summary, detail) in _PLANNED.items():
+        p = sub.add_parser(name, help=summary, description=f"{summary[0].upper()}{summary[1:]}. {detail}")
+        if name == "demo":
+            p.add_argument("--scenes", type=Path, default=None,
+                           help="a scene folder (default: every folder of the shipped scenes, "
+                                "../shared/data/scenarios or $SPARSEWORLD_SCENES)")
+            p.set_defaults(func=_cmd_demo)
+        else:
+            p.set_defaults(func=_cmd_planned)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except SparseWorldError as exc:
+        print(f"sparseworld {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except ImportError as exc:
+        print(f"sparseworld {args.command}: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

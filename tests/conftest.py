@@ -1,0 +1,61 @@
+"""Shared fixtures: the shipped real scenes and helpers to alter them."""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+
+from sparseworld.cli import shipped_scenes
+from sparseworld.runtime.scenes import read_pickle
+
+SCENES = shipped_scenes()
+NUSCENES = SCENES / "nuscenes-mini"
+NGSIM_TRAIN = SCENES / "ngsim" / "train"
+NUSCENES_0061 = NUSCENES / "sd_nuscenes_scene-0061.pkl"
+
+
+@pytest.fixture(scope="session")
+def raw_nuscenes() -> dict:
+    """The raw dict of a shipped nuScenes scene (copy it before altering)."""
+    if not NUSCENES_0061.exists():
+        pytest.fail(f"shipped scenes not found at {SCENES}: set SPARSEWORLD_SCENES or check out ../shared")
+    return read_pickle(NUSCENES_0061)
+
+
+@pytest.fixture
+def raw(raw_nuscenes) -> dict:
+    return copy.deepcopy(raw_nuscenes)
+
+
+def shipped_files() -> list[Path]:
+    return sorted(SCENES.glob("**/*.pkl"))
+
+
+def synthetic_scene(agents: list[dict], ego: dict, T: int = 11, dt: float = 0.1,
+                    map_features: dict | None = None, scene_id: str = "synthetic") -> dict:
+    """A raw ScenarioNet dict with straight-line tracks.
+
+    ``ego`` and each agent: ``{"xy": (x, y), "yaw": rad, "v": (vx, vy), "type": "VEHICLE",
+    "size": (l, w, h)}``; positions advance by v * dt per step; headings stay constant
+    unless ``"yaw_rate"`` is given.
+    """
+    import numpy as np
+
+    def track(tid: str, a: dict) -> dict:
+        t = np.arange(T) * dt
+        xy = np.asarray(a["xy"], float) + np.outer(t, a.get("v", (0.0, 0.0)))
+        l, w, h = a.get("size", (4.5, 1.9, 1.6))
+        return {"type": a.get("type", "VEHICLE"), "metadata": {"type": a.get("type", "VEHICLE"), "object_id": tid},
+                "state": {"position": np.concatenate([xy, np.zeros((T, 1))], 1),
+                          "heading": (a.get("yaw", 0.0) + a.get("yaw_rate", 0.0) * t).astype(np.float32),
+                          "velocity": np.tile(np.asarray(a.get("v", (0.0, 0.0)), np.float32), (T, 1)),
+                          "valid": np.ones(T, np.float32), "length": np.full((T, 1), l, np.float32),
+                          "width": np.full((T, 1), w, np.float32), "height": np.full((T, 1), h, np.float32)}}
+
+    tracks = {"ego": track("ego", ego)}
+    tracks.update({f"a{i}": track(f"a{i}", a) for i, a in enumerate(agents)})
+    return {"id": scene_id, "version": "1.0", "length": T, "dynamic_map_states": {},
+            "metadata": {"dataset": "synthetic", "scenario_id": scene_id, "id": scene_id, "sdc_id": "ego",
+                         "ts": np.arange(T) * dt, "sample_rate": dt},
+            "tracks": tracks, "map_features": map_features or {}}

@@ -1,0 +1,59 @@
+"""The ``sparseworld`` command: help everywhere, data check tables and exit codes."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from conftest import NGSIM_TRAIN, NUSCENES, NUSCENES_0061
+from sparseworld.cli import build_parser, main
+from sparseworld.runtime.scenes import read_pickle, write_scene
+
+SUBCOMMANDS = ["data", "train", "export", "run", "eval", "bench", "demo"]
+
+
+@pytest.mark.parametrize("argv", [[c] for c in SUBCOMMANDS] + [["data", "check"], ["data", "sumo"], ["data", "show"]])
+def test_every_subcommand_has_help(argv, capsys):
+    with pytest.raises(SystemExit) as done:
+        build_parser().parse_args(argv + ["--help"])
+    assert done.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith("usage: sparseworld " + " ".join(argv)) and len(text.splitlines()) >= 4
+
+
+def test_data_check_prints_a_table_for_the_shipped_scenes(capsys):
+    assert main(["data", "check", str(NUSCENES), str(NGSIM_TRAIN)]) == 0
+    out = capsys.readouterr().out
+    assert "scene-0061" in out and "10 scenes (mean)" in out and "67 scenes (mean)" in out
+    assert "10 valid, 0 invalid" in out and "67 valid, 0 invalid" in out
+
+
+def test_data_check_exits_non_zero_and_names_the_bad_scene(tmp_path, capsys):
+    shutil.copy(NUSCENES_0061, tmp_path / "good.pkl")
+    raw = read_pickle(NUSCENES_0061)
+    raw["tracks"]["ego"]["state"]["heading"][3] = float("nan")
+    write_scene(raw, tmp_path / "bad.pkl")
+    assert main(["data", "check", str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert "INVALID scene 'scene-0061' (bad.pkl): tracks['ego'].state.heading: non-finite value at valid step 3" in out
+    assert "1 valid, 1 invalid" in out
+
+
+def test_data_check_on_a_missing_folder(tmp_path, capsys):
+    assert main(["data", "check", str(tmp_path / "nope")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_data_show_draws_a_png(tmp_path):
+    out = tmp_path / "f.png"
+    assert main(["data", "show", str(NUSCENES_0061), "--noise", "camera", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_console_script_runs():
+    exe = shutil.which("sparseworld", path=str(__import__("pathlib").Path(sys.executable).parent))
+    assert exe, "the sparseworld console script is not installed next to this python"
+    out = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith("sparseworld ")

@@ -1,0 +1,73 @@
+"""Layout rules: the runtime is torch-free, and everything installs under ``sparseworld.``."""
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from conftest import NUSCENES_0061
+
+ROOT = Path(__file__).resolve().parent.parent
+RUNTIME_DEPS = {"numpy", "onnxruntime", "fcl"}
+
+_BLOCK_TORCH = """
+import importlib.abc, sys
+class BlockTorch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ImportError("torch is made unimportable for this test")
+sys.meta_path.insert(0, BlockTorch())
+"""
+
+
+def test_runtime_imports_and_works_without_torch():
+    code = _BLOCK_TORCH + f"""
+try:
+    import torch
+except ImportError:
+    pass
+else:
+    raise SystemExit("the torch blocker does not work")
+import sparseworld.runtime as rt
+from sparseworld.runtime.frames import build_frame
+from sparseworld.runtime.noise import NoiseConfig
+frame = build_frame(rt.load_scene({str(NUSCENES_0061)!r}), 50, noise=NoiseConfig.camera_like())
+assert "torch" not in sys.modules
+print("agents", frame.agents.count)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout.split()[-1]) > 0
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "runtime").glob("**/*.py")), ids=lambda p: p.name)
+def test_runtime_imports_only_numpy_onnxruntime_fcl(path):
+    third_party = _imports(path) - set(sys.stdlib_module_names) - {"__future__"}
+    assert third_party <= RUNTIME_DEPS, f"{path.name} imports {sorted(third_party - RUNTIME_DEPS)}"
+
+
+def test_wheel_installs_everything_under_sparseworld(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation",
+                          "-q", "-w", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    wheel = next(tmp_path.glob("sparseworld-*.whl"))
+    tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist()}
+    assert tops == {"sparseworld", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}
+    names = zipfile.ZipFile(wheel).namelist()
+    for pkg in ("runtime", "models", "export", "bench"):
+        assert f"sparseworld/{pkg}/__init__.py" in names

@@ -1,0 +1,188 @@
+"""Scene loading: every shipped scene, the restricted unpickler, accepted variations, faults."""
+from __future__ import annotations
+
+import os
+import pickle
+
+import numpy as np
+import pytest
+
+from conftest import NUSCENES_0061, shipped_files
+from sparseworld.runtime import SceneError, load_scene
+from sparseworld.runtime.scenes import MAP_FEATURE_CATEGORIES, parse_scene, write_scene
+
+
+@pytest.mark.parametrize("path", shipped_files(), ids=lambda p: p.name)
+def test_every_shipped_scene_loads(path):
+    scene = load_scene(path)
+    T = scene.num_steps
+    assert scene.position.shape == (len(scene.track_ids), T, 3)
+    assert scene.valid[scene.sdc_index].any()
+    assert np.isfinite(scene.position).all() and np.abs(scene.heading).max() <= np.pi
+    assert len(scene.map_offsets) == len(scene.map_category) + 1
+
+
+def test_shipped_folders_are_all_there():
+    names = {p.parent.name for p in shipped_files()}
+    assert {"nuscenes-mini", "train", "val"} <= names
+    assert len(shipped_files()) == 85  # the data README's count
+
+
+class _RunsACommand:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_malicious_pickle_is_refused_and_runs_nothing(tmp_path):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "evil.pkl"
+    path.write_bytes(pickle.dumps({"metadata": {}, "tracks": _RunsACommand(marker)}, protocol=4))
+    with pytest.raises(SceneError) as err:
+        load_scene(path)
+    msg = str(err.value)
+    assert "evil.pkl" in msg and ("posix.system" in msg or "os.system" in msg) and "refused global" in msg
+    assert not marker.exists()
+
+
+def test_pickle_of_a_class_instance_is_refused(tmp_path):
+    path = tmp_path / "obj.pkl"
+    path.write_bytes(pickle.dumps({"x": np.random.default_rng(0)}, protocol=4))
+    with pytest.raises(SceneError, match=r"obj\.pkl.*refused global numpy\.random"):
+        load_scene(path)
+
+
+def test_truncated_pickle_is_an_error_naming_the_file(tmp_path):
+    data = NUSCENES_0061.read_bytes()
+    path = tmp_path / "cut.pkl"
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(SceneError, match=r"cut\.pkl: pickle: not a readable pickle"):
+        load_scene(path)
+
+
+def test_numpy_scalars_are_allowed(tmp_path, raw):
+    raw["metadata"]["sample_rate"] = np.float64(0.1)
+    write_scene(raw, tmp_path / "s.pkl")
+    assert load_scene(tmp_path / "s.pkl").sample_rate == pytest.approx(0.1)
+
+
+# --- accepted variations (fixtures made by altering a shipped scene) --------------------
+
+def _map_of(raw, ftype_prefix):
+    return next(k for k, f in raw["map_features"].items() if f["type"].startswith(ftype_prefix))
+
+
+def test_polylines_as_lists_of_tuples_and_planar(raw):
+    ref = parse_scene(raw)
+    lane, line = _map_of(raw, "LANE_"), _map_of(raw, "ROAD_LINE_")
+    raw["map_features"][lane]["polyline"] = [tuple(p) for p in raw["map_features"][lane]["polyline"].tolist()]
+    raw["map_features"][line]["polyline"] = raw["map_features"][line]["polyline"][:, :2]
+    scene = parse_scene(raw)
+    np.testing.assert_array_equal(scene.map_points, ref.map_points)
+    assert any("lists" in n for n in scene.notes)
+
+
+def test_sizes_as_flat_arrays(raw):
+    ref = parse_scene(raw)
+    for tr in raw["tracks"].values():
+        for k in ("length", "width", "height"):
+            tr["state"][k] = tr["state"][k][:, 0]
+    np.testing.assert_array_equal(parse_scene(raw).size, ref.size)
+
+
+def test_zero_velocities_at_track_ends_are_repaired(raw):
+    ref = parse_scene(raw)
+    ego = raw["tracks"]["ego"]["state"]
+    ego["velocity"][0] = 0.0
+    ego["velocity"][-1] = 0.0
+    scene = parse_scene(raw)
+    i = scene.sdc_index
+    # the shipped velocities are central differences; the repair uses one-sided ones at the ends
+    np.testing.assert_allclose(scene.velocity[i, [0, -1]], ref.velocity[i, [0, -1]], atol=0.3)
+    assert np.linalg.norm(scene.velocity[i, 0]) > 1.0
+    assert any("track ends" in n for n in scene.notes)
+
+
+def test_headings_in_degrees_are_converted(raw):
+    ref = parse_scene(raw)
+    for tr in raw["tracks"].values():
+        tr["state"]["heading"] = np.rad2deg(tr["state"]["heading"])
+    scene = parse_scene(raw)
+    np.testing.assert_allclose(np.cos(scene.heading), np.cos(ref.heading), atol=1e-5)
+    assert any("degrees" in n for n in scene.notes)
+
+
+def test_ego_length_and_width_swapped_are_fixed(raw):
+    st = raw["tracks"]["ego"]["state"]
+    st["length"], st["width"] = st["width"].copy(), st["length"].copy()
+    scene = parse_scene(raw)
+    assert scene.size[scene.sdc_index, 0, 0] == pytest.approx(4.08)
+    assert any("swapped" in n for n in scene.notes)
+
+
+def test_crosswalk_polygon_becomes_a_closed_outline(raw):
+    square = np.array([[0, 0, 0], [4, 0, 0], [4, 3, 0], [0, 3, 0]], dtype=float)
+    raw["map_features"]["xw"] = {"type": "CROSSWALK", "polygon": square}
+    scene = parse_scene(raw)
+    i = int(np.flatnonzero(scene.map_category == MAP_FEATURE_CATEGORIES.index("ped_crossing"))[0])
+    outline = scene.polyline(i)
+    assert len(outline) == 5 and np.array_equal(outline[0], outline[-1])
+
+
+# --- faults: an error naming the scene, the field and the fault -------------------------
+
+def _fault(raw, match):
+    with pytest.raises(SceneError, match=match) as err:
+        parse_scene(raw, "x.pkl")
+    assert "scene-0061" in str(err.value) and "x.pkl" in str(err.value)
+
+
+def test_missing_ego_track(raw):
+    del raw["tracks"]["ego"]
+    _fault(raw, r"metadata\.sdc_id: ego track 'ego' is not among the tracks")
+
+
+def test_inconsistent_T(raw):
+    tid = next(k for k in raw["tracks"] if k != "ego")
+    raw["tracks"][tid]["state"]["position"] = raw["tracks"][tid]["state"]["position"][:-1]
+    _fault(raw, rf"tracks\['{tid}'\]\.state\.position: shape \(190, 3\).*T=191")
+
+
+def test_nan_at_a_valid_step(raw):
+    st = raw["tracks"]["ego"]["state"]
+    st["position"][7, 0] = np.nan
+    _fault(raw, r"tracks\['ego'\]\.state\.position: non-finite value at valid step 7")
+
+
+def test_unknown_track_type(raw):
+    tid = next(iter(raw["tracks"]))
+    raw["tracks"][tid]["type"] = "SPACESHIP"
+    _fault(raw, r"\.type: unknown type 'SPACESHIP'")
+
+
+def test_missing_top_level_key(raw):
+    del raw["map_features"]
+    _fault(raw, r"map_features: missing top-level key")
+
+
+def test_timestamps_going_backwards(raw):
+    raw["metadata"]["ts"][5] = raw["metadata"]["ts"][3]
+    _fault(raw, r"metadata\.ts: not strictly increasing at step 5")
+
+
+def test_one_point_lane(raw):
+    lane = _map_of(raw, "LANE_")
+    raw["map_features"][lane]["polyline"] = raw["map_features"][lane]["polyline"][:1]
+    _fault(raw, rf"map_features\['{lane}'\]\.polyline: has 1 point\(s\)")
+
+
+def test_negative_size(raw):
+    raw["tracks"]["ego"]["state"]["width"][3] = -1.0
+    _fault(raw, r"tracks\['ego'\]\.state\.size: non-positive box size")
+
+
+def test_impossible_speed(raw):
+    raw["tracks"]["ego"]["state"]["velocity"][4] = [300.0, 0.0]
+    _fault(raw, r"tracks\['ego'\]\.state\.velocity: speed 300\.0 m/s at step 4")
