@@ -14,7 +14,12 @@ $(VENV)/.runtime: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q -e ".[viz]"
 	touch $@
 
+# torch is pinned to the CPU build that lies on our machines' disk (an unpinned torch pulls
+# a multi-GB CUDA build); elsewhere any torch >= 2.4 works.
+TORCH ?= torch==2.13.0
+
 $(VENV)/.dev: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -q "$(TORCH)"
 	$(BIN)/python -m pip install -q -e ".[dev]"
 	touch $@
 

@@ -1,0 +1,104 @@
+"""The Sparse Dreamer, one step: Global Instance Alignment, then the SparseWorld decoder.
+
+Decoder layer (N layers): self-attention over all tokens of the frame; temporal
+cross-attention of each instance over its own slot in the m cached frames (slots are
+re-associated by track id on the host) and itself, with a time embedding and a
+relative-position embedding of each frame's ego pose; (after the first layer)
+cross-attention on the embeddings of the pre-projected anchors; cross-attention on the
+Fourier-embedded action condition; FFN. Heads: confidence and anchor refinement, whose
+last layers start at zero, so that an untrained dreamer forecasts by GIA alone (constant
+velocity plus ego motion).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from sparseworld.runtime.config import ModelConfig
+
+from .encoders import AgentAnchorEncoder, MapAnchorEncoder, ego_anchor
+from .gia import align_agents, align_map
+from .layers import FFN, AttentionBlock, FourierEmbed, mlp, slot_attention, slot_context
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, cfg: ModelConfig, anchor_attention: bool):
+        super().__init__()
+        d, h = cfg.embed_dims, cfg.num_heads
+        self.self_attn = AttentionBlock(d, h)
+        self.temporal = AttentionBlock(d, h)
+        self.anchor = AttentionBlock(d, h) if anchor_attention else None
+        self.action = AttentionBlock(d, h)
+        self.ffn = FFN(d, cfg.ffn_dims)
+
+
+def _zero_last(head: nn.Sequential) -> nn.Sequential:
+    nn.init.zeros_(head[-1].weight)
+    nn.init.zeros_(head[-1].bias)
+    return head
+
+
+class SparseDreamer(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d, bands = cfg.embed_dims, cfg.fourier_bands
+        self.cfg = cfg
+        self.agent_pos = AgentAnchorEncoder(d)
+        self.map_pos = MapAnchorEncoder(d, 2 * cfg.map_points)
+        self.time_embed = FourierEmbed(1, d, bands, scale=4.0 * cfg.dt * max(cfg.cache_frames, 1))
+        self.pose_embed = FourierEmbed(3, d, bands, scale=50.0)
+        self.velocity_embed = FourierEmbed(2, d, bands, scale=30.0)
+        self.waypoint_embed = FourierEmbed(2, d, bands, scale=60.0)
+        self.waypoint_step = nn.Parameter(torch.zeros(cfg.plan_steps, d))
+        self.command_embed = nn.Linear(cfg.num_commands, d)
+        self.layers = nn.ModuleList(DecoderLayer(cfg, anchor_attention=i > 0) for i in range(cfg.decoder_layers))
+        self.agent_cls = mlp(d, 1)
+        self.agent_reg = _zero_last(mlp(d, 11))
+        self.map_cls = mlp(d, 1)
+        self.map_reg = _zero_last(mlp(d, 2 * cfg.map_points))
+        self.score_bias = nn.Parameter(torch.tensor(3.0))  # initial confidence sigmoid(3) ~ 0.95
+
+    def _action_tokens(self, action: torch.Tensor) -> torch.Tensor:
+        """The action condition as P + 2 tokens: velocity, each waypoint, command."""
+        p = self.cfg.plan_steps
+        vel = self.velocity_embed(action[:, 0:2])[:, None]  # [B, 1, D]
+        wps = self.waypoint_embed(action[:, 2:2 + 2 * p].reshape(-1, p, 2)) + self.waypoint_step  # [B, P, D]
+        cmd = self.command_embed(action[:, 2 + 2 * p:])[:, None]
+        return torch.cat([vel, wps, cmd], 1)
+
+    def forward(self, agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
+                map_mask, ego_feature, action, ego_motion, past_feature, past_mask, past_time, past_pose):
+        cfg = self.cfg
+        b, a, m = agent_anchor.shape[0], cfg.num_agents, cfg.num_map
+        n, d = a + m + 1, cfg.embed_dims
+        # Global Instance Alignment: pre-project the current instances into the next ego frame
+        agents_gia = align_agents(agent_anchor, ego_motion, cfg.dt)  # [B, A, 11]
+        map_gia = align_map(map_anchor, ego_motion)  # [B, M, 2Q]
+        ego_next = ego_anchor(cfg, action[:, 0:2])
+        pos = torch.cat([self.agent_pos(agents_gia), self.map_pos(map_gia), self.agent_pos(ego_next)[:, None]], 1)
+        ones = torch.ones_like(agent_mask[:, :1])
+        mask = torch.cat([agent_mask, map_mask, ones], 1)  # [B, N]
+        x = torch.cat([agent_feature, map_feature, ego_feature[:, None]], 1)  # [B, N, D]
+        # memory: each slot's m cached frames, with a time and a relative-pose embedding per frame
+        frame_pos = self.time_embed(past_time[..., None]) + self.pose_embed(past_pose)  # [B, m, D]
+        context = slot_context(past_feature, frame_pos[:, :, None].expand(-1, -1, n, -1), past_mask)
+        self_pos = pos + self.time_embed(torch.zeros_like(past_time[:, :1, None])) + self.pose_embed(
+            torch.zeros_like(past_pose[:, :1]))  # the current frame: time 0, pose 0
+        act = self._action_tokens(action)
+        act_keep = torch.ones_like(act[..., 0], dtype=torch.bool)
+        zeros = torch.zeros_like(act)
+        for layer in self.layers:
+            x = layer.self_attn(x, pos, x, pos, mask)
+            x = slot_attention(layer.temporal, x, pos, self_pos, context)
+            if layer.anchor is not None:
+                x = layer.anchor(x, pos, pos, torch.zeros_like(pos), mask)
+            x = layer.action(x, pos, act, zeros, act_keep)
+            x = layer.ffn(x)
+        x_agent, x_map, x_ego = x[:, :a], x[:, a:a + m], x[:, a + m]
+        anchor = agents_gia + self.agent_reg(x_agent)
+        yaw = anchor[..., 6:8] / anchor[..., 6:8].norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        anchor = torch.cat([anchor[..., :6], yaw, anchor[..., 8:]], -1)
+        agent_score = torch.sigmoid(self.agent_cls(x_agent)[..., 0] + self.score_bias)
+        map_next = map_gia + self.map_reg(x_map)
+        map_score_next = torch.sigmoid(self.map_cls(x_map)[..., 0] + self.score_bias)
+        return anchor, x_agent, agent_score, map_next, x_map, map_score_next, x_ego

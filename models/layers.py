@@ -1,0 +1,120 @@
+"""Export-friendly building blocks: masked attention, FFN, MLPs, Fourier embeddings.
+
+Attention is written with ``scaled_dot_product_attention`` and an additive float mask
+with a large finite negative (never -inf), so that a row whose keys are all masked gives
+finite (uniform) weights instead of NaN; every stage also keeps at least one valid key
+per row by construction (the token itself, the ego, or a learned null token).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+MASKED = -1e9  # additive attention bias of a masked key
+
+
+def key_bias(mask: torch.Tensor) -> torch.Tensor:
+    """Bool key mask ``[B, Lk]`` (True = attend) -> additive bias ``[B, 1, 1, Lk]``."""
+    return torch.where(mask, 0.0, MASKED)[:, None, None, :]
+
+
+class Attention(nn.Module):
+    """Multi-head attention over masked keys (queries ``[B, Lq, D]``, keys ``[B, Lk, D]``)."""
+
+    def __init__(self, dims: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q, self.k, self.v, self.out = (nn.Linear(dims, dims) for _ in range(4))
+
+    def forward(self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+        b, lq, d = query.shape
+        lk = key.shape[1]
+        h = self.heads
+        q = self.q(query).reshape(b, lq, h, d // h).transpose(1, 2)  # [B, H, Lq, Dh]
+        k = self.k(key).reshape(b, lk, h, d // h).transpose(1, 2)  # [B, H, Lk, Dh]
+        v = self.v(value).reshape(b, lk, h, d // h).transpose(1, 2)
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias(key_mask))  # [B, H, Lq, Dh]
+        return self.out(o.transpose(1, 2).reshape(b, lq, d))
+
+
+class AttentionBlock(nn.Module):
+    """Pre-norm residual attention: ``x + attn(norm(x) + pos, key + key_pos, key)``."""
+
+    def __init__(self, dims: int, heads: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(dims)
+        self.attn = Attention(dims, heads)
+
+    def forward(self, x, pos, key, key_pos, key_mask):
+        q = self.norm(x) + pos
+        return x + self.attn(q, key + key_pos, key, key_mask)
+
+
+class FFN(nn.Module):
+    """Pre-norm residual feed-forward block."""
+
+    def __init__(self, dims: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.LayerNorm(dims), nn.Linear(dims, hidden), nn.ReLU(), nn.Linear(hidden, dims))
+
+    def forward(self, x):
+        return x + self.net(x)
+
+
+def mlp(in_dims: int, out_dims: int, hidden: int | None = None, layers: int = 2) -> nn.Sequential:
+    """SparseDrive's linear-ReLU-LayerNorm stack, ending in a plain linear layer."""
+    hidden = hidden or max(in_dims, out_dims)
+    mods: list[nn.Module] = []
+    d = in_dims
+    for _ in range(layers - 1):
+        mods += [nn.Linear(d, hidden), nn.ReLU(), nn.LayerNorm(hidden)]
+        d = hidden
+    mods.append(nn.Linear(d, out_dims))
+    return nn.Sequential(*mods)
+
+
+class FourierEmbed(nn.Module):
+    """Fourier features of a value vector, then a linear map (NeRF / Drive-OccWorld style).
+
+    ``v / scale`` is expanded into ``[v, sin(2^k pi v), cos(2^k pi v)]`` for ``k < bands``.
+    """
+
+    def __init__(self, in_dims: int, out_dims: int, bands: int, scale: float):
+        super().__init__()
+        self.register_buffer("freqs", (2.0 ** torch.arange(bands)) * math.pi / scale, persistent=False)
+        self.scale = scale
+        self.proj = nn.Linear(in_dims * (1 + 2 * bands), out_dims)
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        x = v[..., None] * self.freqs  # [..., in, bands]
+        feats = torch.cat([v / self.scale, torch.sin(x).flatten(-2), torch.cos(x).flatten(-2)], dim=-1)
+        return self.proj(feats)
+
+
+def gather_tokens(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Rows ``idx [B, k]`` of ``x [B, L, D]`` -> ``[B, k, D]`` (static k, exports as GatherElements)."""
+    return torch.gather(x, 1, idx[..., None].expand(-1, -1, x.shape[-1]))
+
+
+def slot_context(ctx: torch.Tensor, ctx_pos: torch.Tensor, ctx_mask: torch.Tensor):
+    """Flatten a per-slot temporal context once: ``[B, L, N, D]`` -> ``[B*N, L, D]`` (and mask ``[B*N, L]``)."""
+    b, length, n, d = ctx.shape
+    return (ctx.transpose(1, 2).reshape(b * n, length, d), ctx_pos.transpose(1, 2).reshape(b * n, length, d),
+            ctx_mask.transpose(1, 2).reshape(b * n, length))
+
+
+def slot_attention(block: AttentionBlock, x: torch.Tensor, pos: torch.Tensor, self_pos: torch.Tensor, context) -> torch.Tensor:
+    """Each token ``x [B, N, D]`` attends its own queue: itself, then its slot in every context frame.
+
+    The token itself is always a valid key, so no row is fully masked (an empty cache included).
+    """
+    b, n, d = x.shape
+    ctx, ctx_pos, ctx_keep = context
+    flat = x.reshape(b * n, 1, d)
+    keys = torch.cat([flat, ctx], 1)
+    key_pos = torch.cat([self_pos.reshape(b * n, 1, d), ctx_pos], 1)
+    keep = torch.cat([torch.ones_like(ctx_keep[:, :1]), ctx_keep], 1)
+    return block(flat, pos.reshape(b * n, 1, d), keys, key_pos, keep).reshape(b, n, d)

@@ -1,0 +1,175 @@
+"""The PyTorch stages: contracts, GIA geometry, masking, empty caches, FLOPs, a real frame."""
+from __future__ import annotations
+
+import inspect
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import NUSCENES_0061  # noqa: E402
+from sparseworld.models.cost import stage_flops, stage_parameters  # noqa: E402
+from sparseworld.models.gia import align_agents, align_map  # noqa: E402
+from sparseworld.models.inputs import example_inputs, torch_dtype  # noqa: E402
+from sparseworld.models.stages import STAGE_CLASSES, build_stages  # noqa: E402
+from sparseworld.runtime import load_scene  # noqa: E402
+from sparseworld.runtime.config import CONFIGS, get_config  # noqa: E402
+from sparseworld.runtime.contracts import CONTRACTS  # noqa: E402
+from sparseworld.runtime.feeds import empty_history, frame_feeds  # noqa: E402
+from sparseworld.runtime.frames import build_frame  # noqa: E402
+from sparseworld.runtime.geometry import invert_pose, transform_anchors  # noqa: E402
+
+
+@pytest.fixture(scope="module", params=list(CONFIGS))
+def built(request):
+    cfg = CONFIGS[request.param]
+    return cfg, build_stages(cfg, seed=0)
+
+
+def test_gia_against_the_closed_form():
+    # agent at (10, 0) heading +y at 5 m/s; ego turns at 0.2 rad/s and drives 4 m along its arc in 0.5 s
+    dt, dyaw = 0.5, 0.2 * 0.5
+    r = 4.0 / dyaw
+    dx, dy = r * math.sin(dyaw), r * (1 - math.cos(dyaw))
+    anchor = torch.tensor([[[10.0, 0.0, 0.5, 1.5, 0.6, 0.4, 1.0, 0.0, 0.0, 5.0, 0.0]]])
+    motion = torch.tensor([[dx, dy, dyaw]])
+    out = align_agents(anchor, motion, dt)[0, 0]
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    px, py = 10.0 - dx, 2.5 - dy  # advanced by V dt, relative to the new ego position
+    expected_xy = [c * px + s * py, -s * px + c * py]
+    torch.testing.assert_close(out[:2], torch.tensor(expected_xy), atol=1e-5, rtol=0)
+    torch.testing.assert_close(out[6:8], torch.tensor([math.sin(math.pi / 2 - dyaw), math.cos(math.pi / 2 - dyaw)]),
+                               atol=1e-6, rtol=0)
+    torch.testing.assert_close(out[8:10], torch.tensor([5 * s, 5 * c]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(out[2:6], anchor[0, 0, 2:6])  # z and size unchanged
+    # a static map point moves with the ego motion only
+    pts = torch.tensor([[[5.0, 3.0] * 2]])
+    mx, my = 5.0 - dx, 3.0 - dy
+    torch.testing.assert_close(align_map(pts, motion)[0, 0, :2], torch.tensor([c * mx + s * my, -s * mx + c * my]),
+                               atol=1e-5, rtol=0)
+    # the graph's GIA and the host's float64 geometry agree
+    advanced = anchor[0].double().numpy().copy()
+    advanced[:, 0:2] += advanced[:, 8:10] * dt
+    host = transform_anchors(advanced, invert_pose(np.array([dx, dy, dyaw])))
+    np.testing.assert_allclose(out.numpy(), host[0], atol=1e-5)
+
+
+@pytest.mark.parametrize("stage", list(CONTRACTS))
+def test_forward_signature_is_the_contract(stage):
+    params = list(inspect.signature(STAGE_CLASSES[stage].forward).parameters)[1:]
+    assert tuple(params) == CONTRACTS[stage].input_names
+
+
+def _perturb_padding(stage: str, inputs: dict, seed: int) -> dict:
+    """Change every input entry that belongs to a masked (empty) slot."""
+    g = torch.Generator().manual_seed(seed)
+    out = dict(inputs)
+    masks = {"agent": inputs.get("agent_mask"), "map": inputs.get("map_mask")}
+    for spec in CONTRACTS[stage].inputs:
+        name, t = spec.name, inputs[spec.name]
+        if spec.dtype == "bool" or name in ("command", "ego_status", "action", "ego_motion", "ego_feature"):
+            continue
+        if name.startswith(("past_", "future_")):
+            prefix = name.split("_")[0]
+            mask = inputs.get(f"{prefix}_mask")
+            if mask is None or len(spec.shape) < 3 or spec.shape[2] not in ("N", "A"):
+                continue
+            mask = mask if spec.shape[2] == "N" else mask[:, :, :t.shape[2]]
+        else:
+            mask = masks[name.split("_")[0]]
+        noise = torch.randint(0, 3, t.shape, generator=g) if t.dtype == torch.int64 else torch.randn(t.shape, generator=g) * 3
+        pad = ~mask.reshape(*mask.shape, *([1] * (t.dim() - mask.dim())))
+        out[name] = torch.where(pad, noise.to(t.dtype), t)
+    return out
+
+
+def _valid_parts(stage: str, outputs, inputs) -> list[torch.Tensor]:
+    """Each output restricted to occupied slots (agent- or map-indexed outputs), or whole."""
+    parts = []
+    for spec, o in zip(CONTRACTS[stage].outputs, outputs):
+        if len(spec.shape) > 1 and spec.shape[1] == "A":
+            parts.append(o[inputs["agent_mask"]])
+        elif len(spec.shape) > 1 and spec.shape[1] == "M":
+            parts.append(o[inputs["map_mask"]])
+        else:
+            parts.append(o)
+    return parts
+
+
+@pytest.mark.parametrize("stage", list(CONTRACTS))
+def test_stage_contract_padding_and_empty_cache(built, stage):
+    cfg, stages = built
+    module = stages[stage]
+    inputs = example_inputs(stage, cfg, seed=1)
+    with torch.no_grad():
+        outputs = module(*inputs.values())
+        assert len(outputs) == len(CONTRACTS[stage].outputs)
+        for spec, o in zip(CONTRACTS[stage].outputs, outputs):
+            assert tuple(o.shape) == spec.resolve(cfg) and o.dtype == torch_dtype(spec.dtype), spec.name
+            assert torch.isfinite(o).all(), spec.name
+        # masked slots (current, cached, future) do not influence occupied ones
+        perturbed = module(*_perturb_padding(stage, inputs, seed=2).values())
+        for a, b in zip(_valid_parts(stage, outputs, inputs), _valid_parts(stage, perturbed, inputs)):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+        # an all-padding frame and cache (the first frame of an empty scene) stays finite
+        empty = example_inputs(stage, cfg, seed=3, fill=0.0)
+        for o in module(*empty.values()):
+            assert torch.isfinite(o).all()
+
+
+def test_padding_perturbation_is_seen_by_an_unmasked_check(built):
+    """Guard for the test above: the same perturbation applied to *all* slots does change outputs."""
+    cfg, stages = built
+    inputs = example_inputs("dreamer_step", cfg, seed=1, fill=1.0)
+    inputs["agent_mask"][:] = False
+    changed = _perturb_padding("dreamer_step", inputs, seed=2)
+    inputs["agent_mask"][:] = True
+    with torch.no_grad():
+        a = stages["dreamer_step"](*inputs.values())[0]
+        b = stages["dreamer_step"](*changed.values())[0]
+    assert not torch.allclose(a, b)
+
+
+def test_analytic_flops_match_the_flop_counter():
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+    from torch.utils.flop_counter import FlopCounterMode
+
+    for name in ("tiny", "small"):
+        cfg = get_config(name)
+        analytic = stage_flops(cfg)
+        for stage, module in build_stages(cfg).items():
+            with torch.no_grad(), sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+                module(*example_inputs(stage, cfg).values())
+            assert analytic[stage] == counter.get_total_flops(), (name, stage)
+
+
+def test_parameter_counts():
+    cfg = get_config("tiny")
+    stages = build_stages(cfg)
+    assert stage_parameters(cfg) == {k: sum(p.numel() for p in m.parameters()) for k, m in stages.items()}
+    paper = stage_flops(get_config("paper"))
+    assert paper["dreamer_step"] > 10 * stage_flops(cfg)["dreamer_step"]
+
+
+def test_baseline_head_on_a_real_nuscenes_frame():
+    cfg = get_config("small")
+    scene = load_scene(NUSCENES_0061)
+    frame = build_frame(scene, 50, cfg.frame_config())
+    feeds = {**frame_feeds(frame, cfg), **empty_history(cfg)}
+    assert tuple(feeds) == CONTRACTS["baseline_head"].input_names
+    head = build_stages(cfg)["baseline_head"]
+    with torch.no_grad():
+        out = dict(zip(CONTRACTS["baseline_head"].output_names, head(*(torch.from_numpy(v) for v in feeds.values()))))
+    valid = torch.from_numpy(frame.agents.mask)
+    assert valid.sum() == frame.agents.count > 20
+    for v in out.values():
+        assert torch.isfinite(v).all()
+    # motion starts near each agent (the anchors are local offsets from the agent's centre)
+    start = out["motion"][0, valid][:, :, 0]  # first step of every mode
+    centre = torch.from_numpy(frame.agents.anchors[frame.agents.mask, :2])[:, None]
+    assert (start - centre).norm(dim=-1).max() < 20
+    torch.testing.assert_close(out["motion_score"][0, valid].sum(-1), torch.ones(int(valid.sum())))
+    assert out["action"].shape == (1, 2 + 2 * cfg.plan_steps + cfg.num_commands)
+    assert out["action"][0, -cfg.num_commands:].argmax() == frame.ego.command
