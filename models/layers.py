@@ -16,9 +16,12 @@ from torch import nn
 MASKED = -1e9  # additive attention bias of a masked key
 
 
-def key_bias(mask: torch.Tensor) -> torch.Tensor:
-    """Bool key mask ``[B, Lk]`` (True = attend) -> additive bias ``[B, 1, 1, Lk]``."""
-    return torch.where(mask, 0.0, MASKED)[:, None, None, :]
+def key_bias(mask: torch.Tensor, queries: int) -> torch.Tensor:
+    """Bool key mask ``[B, Lk]`` (True = attend) -> additive bias ``[B, 1, Lq, Lk]``.
+
+    Expanded over the queries because onnxruntime's ``Attention`` op does not broadcast them.
+    """
+    return torch.where(mask, 0.0, MASKED)[:, None, None, :].expand(-1, 1, queries, -1)
 
 
 class Attention(nn.Module):
@@ -36,7 +39,7 @@ class Attention(nn.Module):
         q = self.q(query).reshape(b, lq, h, d // h).transpose(1, 2)  # [B, H, Lq, Dh]
         k = self.k(key).reshape(b, lk, h, d // h).transpose(1, 2)  # [B, H, Lk, Dh]
         v = self.v(value).reshape(b, lk, h, d // h).transpose(1, 2)
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias(key_mask))  # [B, H, Lq, Dh]
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias(key_mask, lq))  # [B, H, Lq, Dh]
         return self.out(o.transpose(1, 2).reshape(b, lq, d))
 
 

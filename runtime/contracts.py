@@ -146,9 +146,9 @@ def _motion_outputs(what: str) -> tuple[TensorSpec, ...]:
 
 
 _PLANNER_FEATURES = (
-    _t("agent_feature", "B A D".split(), "float32", "agent features after the motion planner layers"),
-    _t("map_feature", "B M D".split(), "float32", "map features after the motion planner layers"),
-    _t("ego_feature", "B D".split(), "float32", "ego feature after the motion planner layers"),
+    _t("planner_agent_feature", "B A D".split(), "float32", "agent features after the motion planner layers"),
+    _t("planner_map_feature", "B M D".split(), "float32", "map features after the motion planner layers"),
+    _t("planner_ego_feature", "B D".split(), "float32", "ego feature after the motion planner layers"),
 )
 
 
@@ -195,3 +195,15 @@ CONTRACTS: dict[str, StageContract] = {
 }
 
 STAGES = tuple(CONTRACTS)
+
+
+def _check_unique_names() -> None:
+    """ONNX graphs need distinct input and output names; fail at import if a contract breaks that."""
+    for c in CONTRACTS.values():
+        names = c.input_names + c.output_names
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise AssertionError(f"stage {c.name}: names used twice: {dup}")
+
+
+_check_unique_names()
