@@ -6,25 +6,12 @@ torch-free subcommands work on a runtime-only install.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 from sparseworld import __version__
+from sparseworld.paths import shipped_scenes
 from sparseworld.runtime.errors import SparseWorldError
-
-
-
-def shipped_scenes() -> Path:
-    """The shipped real scenes: $SPARSEWORLD_SCENES, else ``../shared/data/scenarios`` of the checkout."""
-    env = os.environ.get("SPARSEWORLD_SCENES")
-    if env:
-        return Path(env)
-    for root in (Path(__file__).resolve().parent.parent, Path.cwd()):
-        if (root.parent / "shared" / "data" / "scenarios").is_dir():
-            return root.parent / "shared" / "data" / "scenarios"
-    return Path("../shared/data/scenarios")
-
 
 _EPILOG = """\
 typical flow:
@@ -112,6 +99,57 @@ def _cmd_data_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    from sparseworld.evaluation.harness import MODEL_PREDICTORS, PREDICTOR_NAMES
+    from sparseworld.evaluation.references import REFERENCES
+    p = sub.add_parser("eval", help="the paper's result tables (forecasting, motion, planning) on real scenes",
+                       description="Run predictors on every 2 Hz keyframe of the scenes and score them against the "
+                                   "exact ground truth: future instance forecasting at 0-2 s (agents: nuScenes "
+                                   "mAP and NDS; map: MapTR AP; retention), motion (minADE, minFDE, miss rate, "
+                                   "EPA) and planning (L2, collision rates under VAD's and SparseDrive's "
+                                   "protocols). Writes metrics.json, report.md (methods as rows, best in bold) "
+                                   "and a PNG of score against horizon. Needs: pip install 'sparseworld[viz]'.")
+    p.add_argument("--predictor", nargs="+", choices=PREDICTOR_NAMES, default=list(REFERENCES), metavar="NAME",
+                   help=f"one or more of {', '.join(PREDICTOR_NAMES)} (default: the references "
+                        f"{' '.join(REFERENCES)}); {' and '.join(MODEL_PREDICTORS)} need trained models")
+    p.add_argument("--scenes", nargs="+", type=Path, required=True, metavar="DIR",
+                   help="folders of ScenarioNet *.pkl scenes")
+    p.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    p.add_argument("--noise", choices=("oracle", "camera"), default="oracle",
+                   help="perception stand-in on the predictors' inputs; the ground truth stays exact "
+                        "(default oracle)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint for --predictor eager")
+    p.add_argument("--artifacts", type=Path, default=None, help="exported artifacts folder for --predictor runtime")
+    p.set_defaults(func=_cmd_eval)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from sparseworld.evaluation import EvalConfig, evaluate, write_report
+    from sparseworld.evaluation.harness import PredictorUnavailable, make_predictor
+    from sparseworld.runtime.frames import FrameConfig
+    from sparseworld.runtime.noise import NoiseConfig
+    from sparseworld.runtime.predictions import FORECAST_HORIZONS
+    from sparseworld.tables import format_table
+    frame_cfg = FrameConfig()
+    weights = {"checkpoint": args.checkpoint, "artifacts": args.artifacts}
+    try:
+        predictors = {n: make_predictor(n, frame_cfg, weights) for n in dict.fromkeys(args.predictor)}
+    except PredictorUnavailable as exc:
+        print(f"sparseworld eval: {exc}", file=sys.stderr)
+        return 2
+    noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
+    results = evaluate(args.scenes, predictors, EvalConfig(frame_cfg, noise))
+    paths = write_report(results, args.out)
+    heads = [f"{what} {t:.1f}s" for what in ("NDS", "map") for t in FORECAST_HORIZONS]
+    rows = [[name] + [("-" if r[key] is None else f"{r[key]:.3f}") for part, key in (("agents", "NDS"), ("map", "mAP"))
+                      for r in m["forecast"][part]] for name, m in results["methods"].items()]
+    print(format_table(["method", *heads], rows))
+    print(f"{results['setup']['frames']} keyframes in {results['setup']['seconds']:.1f} s; wrote "
+          + ", ".join(str(p) for p in paths))
+    return 0
+
+
 # Subcommands delivered by later work: (name, one-line help, what it will do).
 _PLANNED = {
     "train": ("train the PyTorch stages on real and SUMO scenes",
@@ -123,9 +161,6 @@ _PLANNED = {
     "run": ("stream scenes through the torch-free runtime",
             "Frames of every scene through the exported stages, Adaptive Trajectory Selection, "
             "results as JSONL and bird's-eye-view pictures."),
-    "eval": ("the paper's result tables (forecasting, motion, planning) on real scenes",
-             "Forecast mAP / map AP per horizon, minADE/minFDE/miss rate/EPA, L2 and collision rates, "
-             "for the reference methods and the trained model."),
     "bench": ("the paper's efficiency table, measured on this machine",
               "Latency (p50/p90/p99) and memory of the baseline head, the 4-frame generation, the "
               "refiners and trajectory selection, side by side with PyTorch."),
@@ -157,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sparseworld {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_data(sub)
+    _add_eval(sub)
     for name, (summary, detail) in _PLANNED.items():
         p = sub.add_parser(name, help=summary, description=f"{summary[0].upper()}{summary[1:]}. {detail}")
         if name == "demo":

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from sparseworld.cli import shipped_scenes
+from sparseworld.paths import shipped_scenes
 from sparseworld.runtime.scenes import read_pickle
 
 SCENES = shipped_scenes()

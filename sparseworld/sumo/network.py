@@ -30,11 +30,13 @@ class NetParams:
     circles: int = 0
     radius: float = 0.0
     attach_length: float = 60.0
+    tls_cycle: int = 60  # seconds
 
     def as_dict(self) -> dict:
         """Plain dict of the parameters that apply to this kind."""
         keys = ("nx", "ny", "x_length", "y_length") if self.kind != "spider" else ("arms", "circles", "radius")
-        d = {"kind": self.kind, "lanes": self.lanes, "speed": self.speed, "attach_length": self.attach_length}
+        d = {"kind": self.kind, "lanes": self.lanes, "speed": self.speed, "attach_length": self.attach_length,
+             "tls_cycle": self.tls_cycle}
         d.update({k: getattr(self, k) for k in keys})
         return d
 
@@ -42,16 +44,16 @@ class NetParams:
 def sample_params(rng: np.random.Generator) -> NetParams:
     """Draw a network: a 2-3 x 2-3 urban grid, a long 3-lane arterial grid or a spider."""
     kind = KINDS[int(rng.choice(3, p=[0.45, 0.35, 0.2]))]
-    attach = float(rng.integers(5, 8) * 10)
+    common = {"attach_length": float(rng.integers(5, 8) * 10), "tls_cycle": int(rng.integers(4, 7) * 10)}
     if kind == "grid":
         return NetParams(kind, lanes=int(rng.integers(2, 4)), speed=13.89, nx=int(rng.integers(2, 4)),
                          ny=int(rng.integers(2, 4)), x_length=float(rng.integers(7, 13) * 10),
-                         y_length=float(rng.integers(7, 13) * 10), attach_length=attach)
+                         y_length=float(rng.integers(7, 13) * 10), **common)
     if kind == "arterial":
         return NetParams(kind, lanes=3, speed=16.67, nx=4, ny=2, x_length=float(rng.integers(11, 16) * 10),
-                         y_length=float(rng.integers(6, 10) * 10), attach_length=attach)
+                         y_length=float(rng.integers(6, 10) * 10), **common)
     return NetParams(kind, lanes=2, speed=13.89, arms=int(rng.integers(4, 7)), circles=2,
-                     radius=float(rng.integers(7, 10) * 10), attach_length=attach)
+                     radius=float(rng.integers(7, 10) * 10), **common)
 
 
 def build_network(params: NetParams, path: Path) -> None:
@@ -65,8 +67,8 @@ def build_network(params: NetParams, path: Path) -> None:
                  "--grid.attach-length", str(params.attach_length)]
     cmd = [os.path.join(sumo.SUMO_HOME, "bin", "netgenerate"), *shape,
            "--default.lanenumber", str(params.lanes), "--default.speed", str(params.speed),
-           "--tls.guess", "--sidewalks.guess", "--sidewalks.guess.max-speed", "20",
-           "--crossings.guess", "--no-turnarounds", "--output-file", str(path)]
+           "--tls.guess", "--tls.cycle.time", str(params.tls_cycle), "--crossings.guess",
+           "--sidewalks.guess", "--sidewalks.guess.max-speed", "20", "--no-turnarounds", "--output-file", str(path)]
     subprocess.run(cmd, check=True, capture_output=True, env={**os.environ, "SUMO_HOME": sumo.SUMO_HOME})
 
 
@@ -105,7 +107,6 @@ class Connection:
     to_edge: str
     from_lane: str
     next_lane: str  # the internal lane it runs through, else the target lane
-    direction: str  # SUMO dir: s, l, L, r, R, t
 
 
 @dataclass
@@ -150,7 +151,6 @@ def read_net(path: Path) -> Net:
         if src is None or dst is None or "walkingarea" in (src.function, dst.function):
             continue
         from_lane = f"{src.id}_{c.get('fromLane')}"
-        connections.append(Connection(src.id, dst.id, from_lane, c.get("via") or f"{dst.id}_{c.get('toLane')}",
-                                      c.get("dir")))
+        connections.append(Connection(src.id, dst.id, from_lane, c.get("via") or f"{dst.id}_{c.get('toLane')}"))
     junction_types = {j.get("id"): j.get("type") for j in root.iter("junction") if j.get("type") != "internal"}
     return Net(edges, connections, junction_types, [t.get("id") for t in root.iter("tlLogic")])
