@@ -1,0 +1,97 @@
+"""Score-ordered greedy matching and the nuScenes precision / recall / TP-error machinery.
+
+Follows ``nuscenes.eval.detection.algo`` (``accumulate``, ``calc_ap``, ``calc_tp``) and
+``nuscenes.eval.common.utils.cummean`` of the nuScenes devkit, which SparseDrive's motion
+evaluation reuses. Matching is per frame (a ground truth can only be taken within its own
+frame, so only the order of a frame's own predictions matters); curves are over all frames.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+RECALL_POINTS = 101  # nuScenes DetectionMetricData.nelem
+MIN_RECALL = 0.1  # nuScenes detection_cvpr_2019: min_recall
+MIN_PRECISION = 0.1  # and min_precision
+TIE_STEP = 1e-9  # confidence step between tied predictions (see ranked_confidence)
+
+
+def greedy_match(dist: np.ndarray, accept: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """nuScenes' matching: predictions by descending score each take the nearest free ground truth.
+
+    ``dist [P, G]`` (inf: may never match, e.g. another class), ``accept [L, P, G]`` bool
+    (one matching per layer, e.g. per distance threshold: a prediction takes its nearest
+    free ground truth only where ``accept`` holds, else it is unmatched and takes nothing),
+    ``score [P]``. Returns ``[L, P]`` the matched ground-truth index, -1 for none.
+    Predictions accepted nowhere skip the sequential loop.
+    """
+    layers, p, g = accept.shape
+    match = np.full((layers, p), -1, dtype=np.int64)
+    if p == 0 or g == 0:
+        return match
+    order = np.argsort(-score, kind="stable")
+    order = order[accept[:, order].any(axis=(0, 2))]
+    taken = np.zeros((layers, g), dtype=bool)
+    rows = np.arange(layers)
+    for i in order:
+        d = np.where(taken, np.inf, dist[i])  # [L, G]
+        j = d.argmin(axis=1)  # [L]
+        ok = np.isfinite(d[rows, j]) & accept[rows, i, j]
+        match[ok, i] = j[ok]
+        taken[rows[ok], j[ok]] = True
+    return match
+
+
+def cummean(x: np.ndarray) -> np.ndarray:
+    """Running mean ignoring NaNs (nuScenes ``cummean``; all NaN: ones)."""
+    if np.isnan(x).all():
+        return np.ones(len(x))
+    total = np.nancumsum(x.astype(float))
+    count = np.cumsum(~np.isnan(x))
+    return np.divide(total, count, out=np.zeros_like(total), where=count != 0)
+
+
+def ranked_confidence(score: np.ndarray) -> np.ndarray:
+    """Scores sorted in descending order, made strictly decreasing by TIE_STEP per rank.
+
+    The devkit reads the TP errors at confidence values; among tied scores (the oracle and
+    the reference predictors give every box score 1) that reads only the first match.
+    With this key the error at a recall is the running mean up to that recall, and with
+    distinct scores the result is the devkit's.
+    """
+    return score - TIE_STEP * np.arange(len(score))
+
+
+def pr_curve(tp: np.ndarray, confidence: np.ndarray, npos: int) -> tuple[np.ndarray, np.ndarray]:
+    """Precision and confidence at 101 recall points (nuScenes ``accumulate``).
+
+    ``tp [N]`` bool and ``confidence [N]`` (:func:`ranked_confidence`) of every prediction,
+    by descending score. No true positive gives zeros (``DetectionMetricData.no_predictions``).
+    """
+    if npos == 0 or not tp.any():
+        return np.zeros(RECALL_POINTS), np.zeros(RECALL_POINTS)
+    ctp = np.cumsum(tp).astype(float)
+    cfp = np.cumsum(~tp).astype(float)
+    recall_points = np.linspace(0.0, 1.0, RECALL_POINTS)
+    rec = ctp / npos
+    precision = np.interp(recall_points, rec, ctp / (ctp + cfp), right=0)
+    return precision, np.interp(recall_points, rec, confidence, right=0)
+
+
+def average_precision(precision: np.ndarray) -> float:
+    """nuScenes ``calc_ap``: mean precision above 10% recall, less 10% precision, normalised."""
+    prec = precision[round(100 * MIN_RECALL) + 1:] - MIN_PRECISION
+    return float(np.clip(prec, 0.0, None).mean() / (1.0 - MIN_PRECISION))
+
+
+def tp_error(confidence: np.ndarray, tp_confidence: np.ndarray, errors: np.ndarray) -> float:
+    """nuScenes ``calc_tp`` of one error: its running mean over the true positives (by
+    descending score), read at the curve's confidences, averaged from 10% recall to the
+    highest recall reached; 1 when that is below 10%. NaN errors are left out (``cummean``).
+    """
+    first = round(100 * MIN_RECALL) + 1
+    nonzero = np.flatnonzero(confidence)
+    last = nonzero[-1] if len(nonzero) else 0
+    if last < first:
+        return 1.0
+    curve = np.interp(confidence[::-1], tp_confidence[::-1], cummean(errors)[::-1])[::-1]
+    return float(curve[first:last + 1].mean())

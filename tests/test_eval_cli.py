@@ -1,0 +1,87 @@
+"""``sparseworld eval`` on real nuScenes-mini scenes: outputs, report layout, predictor errors."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from conftest import NUSCENES
+from sparseworld.cli import main
+
+TWO_SCENES = ("sd_nuscenes_scene-0061.pkl", "sd_nuscenes_scene-0103.pkl")
+
+
+@pytest.fixture(scope="module")
+def two_scenes(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("scenes")
+    for name in TWO_SCENES:
+        shutil.copy(NUSCENES / name, folder / name)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def evaluated(two_scenes, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    assert main(["eval", "--scenes", str(two_scenes), "--out", str(out)]) == 0
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+def test_eval_writes_metrics_report_and_plot(evaluated, capsys):
+    out, metrics = evaluated
+    assert metrics["setup"]["scenes"] == ["scene-0061", "scene-0103"] and metrics["setup"]["frames"] == 79
+    assert list(metrics["methods"]) == ["copy-paste", "projection", "const-vel"]
+    assert (out / "forecast_vs_horizon.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    for heading in ("### Agents, NDS", "### Agents, mAP", "### Map, mAP", "## Motion prediction", "## Planning"):
+        assert heading in report
+    nds = report.split("### Agents, NDS")[1].split("###")[0]
+    assert "| method | 0.0 s | 0.5 s | 1.0 s | 1.5 s | 2.0 s | retention 2.0 s |" in nds
+    const_vel = next(line for line in nds.splitlines() if line.startswith("| const-vel"))
+    assert const_vel.count("**") == 2 * 6  # best at every horizon and in retention
+    assert "ped_crossing" in report  # no crosswalks in these scenes: skipped and said so
+
+
+def test_eval_numbers_make_sense(evaluated):
+    methods = evaluated[1]["methods"]
+    now = {n: m["forecast"]["agents"][0] for n, m in methods.items()}
+    in_2s = {n: m["forecast"]["agents"][-1] for n, m in methods.items()}
+    assert all(r["mAP"] == pytest.approx(1.0) and r["NDS"] == pytest.approx(1.0) for r in now.values())  # oracle
+    assert in_2s["const-vel"]["NDS"] > in_2s["projection"]["NDS"] > in_2s["copy-paste"]["NDS"]
+    assert in_2s["projection"]["mAP"] != in_2s["copy-paste"]["mAP"]  # the ego moves in these scenes
+    kept = methods["const-vel"]["forecast"]["retention"]["agents_NDS"][-1]
+    assert kept == pytest.approx(100 * in_2s["const-vel"]["NDS"])
+    assert methods["const-vel"]["motion"]["car"]["EPA"] > 0.5
+    plan = methods["const-vel"]["planning"]
+    assert 0.0 < plan["selected"]["L2"]["1s"] < plan["selected"]["L2"]["3s"] < 3.0
+    assert methods["copy-paste"]["motion"] is None and methods["copy-paste"]["planning"] is None
+
+
+def test_camera_noise_degrades_the_inputs_but_not_the_truth(two_scenes, tmp_path):
+    one = tmp_path / "one"
+    one.mkdir()
+    shutil.copy(two_scenes / TWO_SCENES[1], one / TWO_SCENES[1])
+    assert main(["eval", "--predictor", "copy-paste", "--scenes", str(one), "--out", str(tmp_path / "o"),
+                 "--noise", "camera"]) == 0
+    result = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    now = result["methods"]["copy-paste"]["forecast"]["agents"][0]
+    assert result["setup"]["noise"]["miss_rate"] > 0
+    assert 0.3 < now["mAP"] < 0.95 and now["mATE"] > 0.05  # noisy detections against exact truth
+
+
+@pytest.mark.parametrize("argv, needs", [
+    (["--predictor", "eager"], "--checkpoint"),
+    (["--predictor", "copy-paste", "runtime"], "--artifacts"),
+    (["--predictor", "eager", "--checkpoint", "model.safetensors"], "does not provide yet"),
+    (["--predictor", "runtime", "--artifacts", "artifacts"], "does not provide yet"),
+])
+def test_model_predictors_say_what_they_need(argv, needs, two_scenes, tmp_path, capsys):
+    assert main(["eval", *argv, "--scenes", str(two_scenes), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sparseworld eval: --predictor ") and needs in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_eval_on_a_missing_folder_fails_cleanly(tmp_path, capsys):
+    assert main(["eval", "--scenes", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 1
+    assert "does not exist" in capsys.readouterr().err
