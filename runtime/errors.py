@@ -23,3 +23,14 @@ class FrameError(SparseWorldError):
     def __init__(self, field: str, fault: str):
         self.field, self.fault = field, fault
         super().__init__(f"frame: {field}: {fault}")
+
+
+class ArtifactError(SparseWorldError):
+    """Exported artifacts (manifest, ONNX files) are missing, corrupt or do not match.
+
+    The message names the file and the field.
+    """
+
+    def __init__(self, file: str, field: str, fault: str):
+        self.file, self.field, self.fault = file, field, fault
+        super().__init__(f"artifact {file}: {field}: {fault}")

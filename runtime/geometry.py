@@ -68,3 +68,9 @@ def invert_pose(pose: np.ndarray) -> np.ndarray:
     """The pose of the parent frame expressed in the frame of ``pose``."""
     return relative_pose(pose, np.zeros(3))
 
+
+
+def compose_pose(pose: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """The pose ``rel`` (given in the frame of ``pose``) expressed in the parent frame of ``pose``."""
+    pose, rel = np.asarray(pose, dtype=np.float64), np.asarray(rel, dtype=np.float64)
+    return np.concatenate([to_parent(rel[:2], pose), [float(wrap_angle(pose[2] + rel[2]))]])

@@ -1,0 +1,111 @@
+"""``sparseworld export``: all stages -> ONNX files, the validation ladder, then the manifest.
+
+The manifest is written last and only when every check passed, atomically; a failed
+export removes any previous manifest and writes ``validation_failed.json`` instead, so a
+half-written or failed folder never looks valid to the runtime.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+from dataclasses import dataclass
+from importlib.metadata import version
+from pathlib import Path
+from typing import Callable
+
+import onnx
+
+from sparseworld.models.runner import TorchRunner
+from sparseworld.models.stages import Stage
+from sparseworld.runtime.config import ModelConfig
+from sparseworld.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, check_manifest, interface, sha256_file
+from sparseworld.runtime.sessions import OrtRunner
+from sparseworld.tables import format_table
+
+from .onnx_export import DEFAULT_OPSET, EXPORTER, export_stage
+from .validate import LadderReport, run_ladder, validation_sequences
+
+FAILED = "validation_failed.json"
+
+
+@dataclass
+class ExportResult:
+    passed: bool
+    folder: Path
+    reports: dict[str, LadderReport]
+    table: str
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("sparseworld", "torch", "onnx", "onnxruntime", "onnxscript", "numpy"):
+        try:
+            out[pkg] = version(pkg)
+        except Exception:  # not installed as a distribution
+            out[pkg] = "unknown"
+    return out
+
+
+def _stage_entry(folder: Path, file: str, stage: str, cfg: ModelConfig) -> dict:
+    path = folder / file
+    model = onnx.load(str(path))
+    return {"file": file, "sha256": sha256_file(path), "bytes": path.stat().st_size,
+            "nodes": len(model.graph.node), **interface(stage, cfg)}
+
+
+def export_artifacts(cfg: ModelConfig, stages: dict[str, Stage], out: Path, scenes: list[Path], weights: dict,
+                     opset: int = DEFAULT_OPSET, precision: str = "fp32", val_scenes: int = 2, val_frames: int = 6,
+                     log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> ExportResult:
+    """Export, check and validate every stage into ``out``; see the module docstring."""
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in (out / MANIFEST, out / FAILED):
+        stale.unlink(missing_ok=True)
+    entries = {}
+    for stage, module in stages.items():
+        file = f"{stage}.onnx"
+        log(f"[{stage}] export -> {out / file}")
+        export_stage(module, cfg, out / file, opset)
+        log(f"[{stage}] check: onnx.checker (full), static shapes, no control flow: ok")
+        entries[stage] = _stage_entry(out, file, stage, cfg)
+    data = {"format": FORMAT, "format_version": FORMAT_VERSION, "versions": _versions(), "exporter": EXPORTER,
+            "opset": opset, "config": cfg.to_dict(), "weights": weights, "stages": {"fp32": entries}}
+    if precision == "int8":
+        from .quantize import quantize_stages
+        data["stages"]["int8"] = {stage: _stage_entry(out, file, stage, cfg)
+                                  for stage, file in quantize_stages(out, entries, log).items()}
+    manifest = check_manifest(out, data)
+    log(f"[validate] {val_scenes} scene(s) x {val_frames} frames from {', '.join(map(str, scenes))}")
+    sequences = validation_sequences(cfg, scenes, val_scenes, val_frames)
+    reference = TorchRunner(stages)
+    reports = {"fp32": run_ladder(cfg, reference, OrtRunner(manifest, "fp32"), sequences, "fp32")}
+    if precision == "int8":
+        reports["int8"] = run_ladder(cfg, reference, OrtRunner(manifest, "int8"), sequences, "int8")
+    data["validation"] = {p: r.to_dict() for p, r in reports.items()}
+    passed = all(r.passed for r in reports.values())
+    target = out / (MANIFEST if passed else FAILED)
+    tmp = target.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, target)
+    return ExportResult(passed, out, reports, _closing_table(data, reports))
+
+
+def _closing_table(data: dict, reports: dict[str, LadderReport]) -> str:
+    rows = []
+    for precision, table in data["stages"].items():
+        rep = reports[precision]
+        for stage, e in table.items():
+            s = rep.stage_summary(stage)
+            rows.append([stage, precision, e["file"], f"{e['bytes'] / 1024:.0f}", e["nodes"], f"{s['max_abs']:.1e}",
+                         f"{s['min_cosine']:.7f}", "pass" if s["passed"] else "FAIL"])
+    text = format_table(["stage", "prec", "file", "KiB", "nodes", "max abs", "min cos", "parity"], rows)
+    lines = [text, ""]
+    for precision, rep in reports.items():
+        drift = ", ".join(f"{d:.1e}" for d in rep.drift_agents)
+        agree = ", ".join(f"{k} {v:.1%}" for k, v in rep.agreement.items())
+        lines.append(f"{precision}: rollout drift per step (agents, m): {drift}; decisions: {agree}; "
+                     f"{rep.frames} frames -> {'PASS' if rep.passed else 'FAIL'}")
+        lines += [f"  FAIL {f}" for f in rep.failures]
+    return "\n".join(lines)
+

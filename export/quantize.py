@@ -1,0 +1,48 @@
+"""int8 graphs of the heavy stages (onnxruntime dynamic quantization).
+
+Recipe measured on this CPU (AVX-512 VNNI / AMX int8): signed int8 weights, per channel,
+``MatMul`` nodes only (quantizing other op types breaks the opset-23 ``Attention`` op),
+with the output heads (regression, classification, motion and plan heads) left in fp32:
+they carried most of the error when quantized. Unsigned weights miss the AMX kernel.
+Geometry (GIA, anchors) has no MatMul and stays fp32.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import onnx
+from onnxruntime.quantization import QuantType, quantize_dynamic
+
+from .onnx_export import quiet_logs
+
+HEAVY_STAGES = ("baseline_head", "dreamer_step", "future_planner", "motion_refiner")
+# module scopes whose MatMuls stay fp32
+FP32_SCOPES = ("dreamer.agent_reg", "dreamer.map_reg", "dreamer.agent_cls", "dreamer.map_cls", "motion", "plan")
+
+
+def _scopes(node: onnx.NodeProto) -> list[str]:
+    for p in node.metadata_props:
+        if p.key == "pkg.torch.onnx.name_scopes":
+            return [s.strip(" '") for s in p.value.strip("[]").split(",")]
+    return []
+
+
+def head_matmuls(model: onnx.ModelProto) -> list[str]:
+    """Names of the MatMul nodes inside the output heads."""
+    return [n.name for n in model.graph.node if n.op_type == "MatMul" and any(s in FP32_SCOPES for s in _scopes(n))]
+
+
+def quantize_stages(folder: Path, fp32_entries: dict, log: Callable[[str], None]) -> dict[str, str]:
+    """Write ``<stage>.int8.onnx`` for the heavy stages; returns stage -> file name."""
+    out = {}
+    for stage in HEAVY_STAGES:
+        src = folder / fp32_entries[stage]["file"]
+        dst = folder / f"{stage}.int8.onnx"
+        keep = head_matmuls(onnx.load(str(src)))
+        with quiet_logs(""):
+            quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul"], per_channel=True,
+                             weight_type=QuantType.QInt8, nodes_to_exclude=keep)
+        log(f"[{stage}] int8: MatMul weights quantized per channel, {len(keep)} head MatMuls kept fp32")
+        out[stage] = dst.name
+    return out

@@ -1,0 +1,193 @@
+"""The validation ladder export runs on its own graphs (fatal by default).
+
+1. **Per stage**: every stage is run by onnxruntime on the inputs it received during a
+   real PyTorch rollout over frames built from the shipped scenes (so dreamer and FMP see
+   real intermediate tensors, caches included), against PyTorch's outputs: max absolute
+   and relative error of every output and cosine similarity; occupied slots only.
+2. **Rollout**: the whole frame loop run by both backends from the same frames; drift of
+   forecast agent centres and map points per rollout step, in metres.
+3. **Decisions**: the selected motion mode of every agent (baseline and refined) and the
+   selected ego plan mode (base and refined) agree frame by frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sparseworld.runtime.config import ModelConfig
+from sparseworld.runtime.contracts import CONTRACTS
+from sparseworld.runtime.frames import Frame, build_frame, keyframe_steps
+from sparseworld.runtime.noise import NoiseConfig
+from sparseworld.runtime.rollout import Pipeline, RolloutResult, StageRunner
+from sparseworld.runtime.scenes import load_scene, scene_files
+
+# fp32 gates (the issue's tolerances)
+FP32_MAX_ABS = 1e-4  # anchors, scores, trajectories, actions
+FP32_MIN_COSINE = 0.99999  # features
+FP32_MAX_DRIFT = 1e-3  # metres at the last rollout step
+# int8 gates (task level)
+INT8_MAX_DRIFT = 0.05
+INT8_MIN_AGREEMENT = 0.99
+
+
+class RecordingRunner:
+    """Passes calls through and keeps (stage, feeds, outputs) of each."""
+
+    def __init__(self, runner: StageRunner):
+        self.runner = runner
+        self.calls: list[tuple[str, dict, dict]] = []
+
+    def run(self, stage: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = self.runner.run(stage, feeds)
+        self.calls.append((stage, {k: v.copy() for k, v in feeds.items()}, out))
+        return out
+
+
+def validation_sequences(cfg: ModelConfig, folders: list[Path], scenes: int, frames: int) -> list[list[Frame]]:
+    """Consecutive keyframes of the first ``scenes`` scenes (camera-like noise, seed 0)."""
+    files = [f for folder in folders for f in scene_files(folder)][:scenes]
+    noise, fcfg = NoiseConfig.camera_like(seed=0), cfg.frame_config(ground_truth=False)
+    out = []
+    for f in files:
+        scene = load_scene(f)
+        out.append([build_frame(scene, int(s), fcfg, noise) for s in keyframe_steps(scene, fcfg)[:frames]])
+    return out
+
+
+@dataclass
+class OutputParity:
+    stage: str
+    output: str
+    kind: str  # "feature" (cosine gate) or "value" (max-abs gate)
+    max_abs: float
+    max_rel: float
+    cosine: float
+    passed: bool
+
+
+@dataclass
+class LadderReport:
+    precision: str
+    parity: list[OutputParity] = field(default_factory=list)
+    drift_agents: list[float] = field(default_factory=list)  # per rollout step, metres
+    drift_map: list[float] = field(default_factory=list)
+    agreement: dict[str, float] = field(default_factory=dict)  # decision -> fraction of frames/agents
+    frames: int = 0
+    failures: list[str] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures
+
+    def stage_summary(self, stage: str) -> dict:
+        rows = [p for p in self.parity if p.stage == stage]
+        values = [p.max_abs for p in rows if p.kind == "value"]
+        cos = [p.cosine for p in rows if p.kind == "feature"]
+        return {"max_abs": max(values, default=0.0), "min_cosine": min(cos, default=1.0),
+                "passed": all(p.passed for p in rows)}
+
+    def to_dict(self) -> dict:
+        return {"precision": self.precision, "frames": self.frames, "passed": self.passed,
+                "failures": self.failures, "drift_agents_m": self.drift_agents, "drift_map_m": self.drift_map,
+                "agreement": self.agreement,
+                "stages": {s: self.stage_summary(s) for s in CONTRACTS},
+                "outputs": [p.__dict__ for p in self.parity]}
+
+
+def _occupied(stage: str, name: str, value: np.ndarray, feeds: dict) -> np.ndarray:
+    spec = next(t for t in CONTRACTS[stage].outputs if t.name == name)
+    if len(spec.shape) > 1 and spec.shape[1] == "A":
+        return value[feeds["agent_mask"]]
+    if len(spec.shape) > 1 and spec.shape[1] == "M":
+        return value[feeds["map_mask"]]
+    return value
+
+
+def _compare(ref: np.ndarray, got: np.ndarray) -> tuple[float, float, float]:
+    ref, got = ref.astype(np.float64).ravel(), got.astype(np.float64).ravel()
+    if ref.size == 0:
+        return 0.0, 0.0, 1.0
+    diff = float(np.abs(ref - got).max())
+    rel = diff / max(float(np.abs(ref).max()), 1e-6)
+    denom = np.linalg.norm(ref) * np.linalg.norm(got)
+    cos = float(ref @ got / denom) if denom > 0 else float(np.array_equal(ref, got))
+    return diff, rel, cos
+
+
+def stage_parity(calls: list[tuple[str, dict, dict]], runner: StageRunner, gate: bool) -> list[OutputParity]:
+    """Rung 1: every recorded call re-run by ``runner``; worst figures per stage output."""
+    worst: dict[tuple[str, str], list[float]] = {}
+    for stage, feeds, ref in calls:
+        got = runner.run(stage, feeds)
+        for name in CONTRACTS[stage].output_names:
+            a = _occupied(stage, name, ref[name], feeds)
+            b = _occupied(stage, name, got[name], feeds)
+            if a.dtype == np.int64 or a.dtype == bool:
+                a, b = a.astype(np.float64), b.astype(np.float64)
+            d, r, c = _compare(a, b)
+            w = worst.setdefault((stage, name), [0.0, 0.0, 1.0])
+            w[0], w[1], w[2] = max(w[0], d), max(w[1], r), min(w[2], c)
+    rows = []
+    for (stage, name), (d, r, c) in worst.items():
+        kind = "feature" if name.endswith("feature") else "value"
+        ok = (c >= FP32_MIN_COSINE) if kind == "feature" else (d <= FP32_MAX_ABS)
+        rows.append(OutputParity(stage, name, kind, d, r, c, ok or not gate))
+    return rows
+
+
+def _run_sequences(cfg: ModelConfig, runner: StageRunner, sequences: list[list[Frame]]) -> list[RolloutResult]:
+    pipe, out = Pipeline(cfg, runner), []
+    for frames in sequences:
+        pipe.reset()
+        out += [pipe.step(f) for f in frames]
+    return out
+
+
+def _selected_plan_mode(outputs: dict, command: int) -> int:
+    return int(np.argmax(outputs["plan_score"][0, command]))
+
+
+def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner, sequences: list[list[Frame]],
+               precision: str = "fp32") -> LadderReport:
+    """All three rungs; failures are collected (not raised) so the report shows every one."""
+    report = LadderReport(precision)
+    recorder = RecordingRunner(reference)
+    ref_results = _run_sequences(cfg, recorder, sequences)
+    got_results = _run_sequences(cfg, candidate, sequences)
+    frames = [f for seq in sequences for f in seq]
+    report.frames = len(frames)
+    # rung 1
+    report.parity = stage_parity(recorder.calls, candidate, gate=precision == "fp32")
+    report.failures += [f"{p.stage}.{p.output}: max abs {p.max_abs:.2e}, cosine {p.cosine:.7f}"
+                        for p in report.parity if not p.passed]
+    # rung 2
+    drift_a = np.zeros(cfg.future_steps)
+    drift_m = np.zeros(cfg.future_steps)
+    agree = {"base motion mode": [], "refined motion mode": [], "base plan mode": [], "refined plan mode": []}
+    for frame, ref, got in zip(frames, ref_results, got_results):
+        am, mm = frame.agents.mask, frame.map.mask
+        da = np.linalg.norm(ref.forecast_agent_anchor[:, am, :2] - got.forecast_agent_anchor[:, am, :2], axis=-1)
+        dm = np.linalg.norm(ref.forecast_map_points[:, mm] - got.forecast_map_points[:, mm], axis=-1)
+        drift_a = np.maximum(drift_a, da.reshape(cfg.future_steps, -1).max(axis=1, initial=0.0))
+        drift_m = np.maximum(drift_m, dm.reshape(cfg.future_steps, -1).max(axis=1, initial=0.0))
+        for key, r, g in (("base motion mode", ref.base, got.base),
+                          ("refined motion mode", ref.refined_motion, got.refined_motion)):
+            agree[key] += list(r["motion_score"][0, am].argmax(-1) == g["motion_score"][0, am].argmax(-1))
+        cmd = frame.ego.command
+        agree["base plan mode"].append(_selected_plan_mode(ref.base, cmd) == _selected_plan_mode(got.base, cmd))
+        agree["refined plan mode"].append(_selected_plan_mode(ref.refined_plan, cmd)
+                                          == _selected_plan_mode(got.refined_plan, cmd))
+    report.drift_agents, report.drift_map = drift_a.tolist(), drift_m.tolist()
+    report.agreement = {k: float(np.mean(v)) if v else 1.0 for k, v in agree.items()}
+    max_drift = FP32_MAX_DRIFT if precision == "fp32" else INT8_MAX_DRIFT
+    for what, d in (("agent", drift_a[-1]), ("map", drift_m[-1])):
+        if d > max_drift:
+            report.failures.append(f"rollout: {what} drift {d:.2e} m at step {cfg.future_steps} > {max_drift} m")
+    # rung 3 (int8 is gated on the plan decisions only; motion modes are reported)
+    min_agree = 1.0 if precision == "fp32" else INT8_MIN_AGREEMENT
+    for key, frac in report.agreement.items():
+        if frac < min_agree and (precision == "fp32" or "plan" in key):
+            report.failures.append(f"decisions: {key} agrees on {frac:.1%} < {min_agree:.0%}")
+    return report

@@ -1,0 +1,118 @@
+"""The artifact manifest: what export wrote, checked before anything is loaded.
+
+``manifest.json`` lists the format version, the package and library versions, the opset,
+the model config, and for every stage its ONNX file, sha256 and the full tensor interface
+(from ``contracts.py``), plus the validation figures. :func:`load_manifest` refuses a
+manifest of another format version, a config with unknown keys, a file outside the
+artifact folder, a missing file, a hash mismatch, and an interface that differs from the
+contracts of this package.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import ModelConfig
+from .contracts import CONTRACTS
+from .errors import ArtifactError, SparseWorldError
+
+MANIFEST = "manifest.json"
+FORMAT = "sparseworld-artifacts"
+FORMAT_VERSION = 1
+PRECISIONS = ("fp32", "int8")
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def interface(stage: str, cfg: ModelConfig) -> dict:
+    """The manifest's record of a stage's inputs and outputs (from the contracts)."""
+    c = CONTRACTS[stage]
+    return {"inputs": [t.to_dict(cfg) for t in c.inputs], "outputs": [t.to_dict(cfg) for t in c.outputs]}
+
+
+@dataclass(frozen=True)
+class Manifest:
+    folder: Path
+    data: dict
+    config: ModelConfig
+
+    def stage_file(self, stage: str, precision: str = "fp32") -> Path:
+        return self.folder / self.data["stages"][precision][stage]["file"]
+
+    @property
+    def precisions(self) -> tuple[str, ...]:
+        return tuple(self.data["stages"])
+
+
+def load_manifest(folder: str | Path, check_hashes: bool = True) -> Manifest:
+    """Read and check ``folder/manifest.json`` (see the module docstring for what is refused)."""
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise ArtifactError(str(path), "file", "missing: run `sparseworld export` first (a failed export "
+                            "leaves no manifest)")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ArtifactError(str(path), "json", f"unreadable: {exc}") from exc
+    return check_manifest(folder, data, check_hashes)
+
+
+def check_manifest(folder: Path, data: dict, check_hashes: bool = True) -> Manifest:
+    """Check manifest contents against the files in ``folder`` and this package's contracts."""
+    path = folder / MANIFEST
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        got = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise ArtifactError(str(path), "format", f"is {got!r}, expected {FORMAT!r}")
+    if data.get("format_version") != FORMAT_VERSION:
+        raise ArtifactError(str(path), "format_version", f"is {data.get('format_version')!r}; this runtime reads "
+                            f"version {FORMAT_VERSION}: re-export with this package")
+    try:
+        cfg = ModelConfig.from_dict(data.get("config", {}))
+    except (SparseWorldError, TypeError) as exc:
+        raise ArtifactError(str(path), "config", str(exc)) from exc
+    stages = data.get("stages")
+    if not isinstance(stages, dict) or "fp32" not in stages:
+        raise ArtifactError(str(path), "stages", "missing the fp32 stages")
+    for precision, table in stages.items():
+        if precision not in PRECISIONS:
+            raise ArtifactError(str(path), f"stages.{precision}", f"unknown precision (expected {PRECISIONS})")
+        _check_stages(folder, path, precision, table, cfg, check_hashes)
+    return Manifest(folder, data, cfg)
+
+
+def _check_stages(folder: Path, path: Path, precision: str, table: dict, cfg: ModelConfig, check_hashes: bool):
+    missing = [s for s in CONTRACTS if s not in table]
+    if precision == "fp32" and missing:  # reduced precision may cover the heavy stages only
+        raise ArtifactError(str(path), f"stages.{precision}", f"missing stage(s) {missing}")
+    unknown = sorted(set(table) - set(CONTRACTS))
+    if unknown:
+        raise ArtifactError(str(path), f"stages.{precision}", f"unknown stage(s) {unknown}")
+    root = folder.resolve()
+    for stage in table:
+        entry = table[stage]
+        name = entry.get("file", "")
+        file = (folder / name).resolve()
+        if Path(name).is_absolute() or root not in file.parents:
+            raise ArtifactError(str(path), f"stages.{precision}.{stage}.file",
+                                f"{name!r} points outside the artifact folder")
+        if not file.is_file():
+            raise ArtifactError(str(file), "file", f"missing (listed for stage {stage})")
+        if check_hashes and sha256_file(file) != entry.get("sha256"):
+            raise ArtifactError(str(file), "sha256", "does not match the manifest: the file changed or is corrupt")
+        expected = interface(stage, cfg)
+        for side in ("inputs", "outputs"):
+            got = [{k: t.get(k) for k in ("name", "shape", "dtype")} for t in entry.get(side, [])]
+            want = [{k: t[k] for k in ("name", "shape", "dtype")} for t in expected[side]]
+            if got != want:
+                diff = next(((g, w) for g, w in zip(got, want) if g != w), (got[len(want):] or None, want[len(got):] or None))
+                raise ArtifactError(str(path), f"stages.{precision}.{stage}.{side}",
+                                    f"differs from this package's contract: manifest {diff[0]}, expected {diff[1]}")

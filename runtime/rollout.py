@@ -1,0 +1,192 @@
+"""The frame loop: baseline head, f-step Sparse Dreamer + FMP rollout, refiners.
+
+The loop is written once against a :class:`StageRunner` (named numpy arrays in, named
+numpy arrays out), so the exported runtime (onnxruntime sessions) and the PyTorch eager
+pipeline (``models.runner.TorchRunner``) run exactly the same orchestration and host
+geometry. Host geometry (poses, the ego motion of a plan, carrying anchors between
+frames) is float64.
+
+One frame at time t:
+
+1. the Instance Memory Queue gives the history (frames < t, re-associated, carried into
+   the current ego frame); the baseline head gives features, motion, plans and C_t;
+   the frame is pushed into the queue;
+2. a rollout cache starts from the same history; for j = 1..f: the Sparse Dreamer maps
+   the instances of step j-1 and C_{j-1} to I_j in the predicted ego frame of step j,
+   step j-1 is pushed into the rollout cache, the FMP runs on I_j (history: the rollout
+   cache) and gives C_j;
+3. the motion and planning refiners run with the f predicted frames as context.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .config import ModelConfig
+from .contracts import CONTRACTS
+from .errors import FrameError
+from .feeds import ego_status, frame_feeds
+from .frames import Frame
+from .geometry import compose_pose, relative_pose, rotate, to_parent, transform_anchors
+from .imq import InstanceMemoryQueue, RolloutCache, seed_rollout
+
+# A frame arriving later than this after the previous one starts a new scene (cache reset).
+MAX_FRAME_GAP = 1.0  # seconds (two keyframes)
+# Below this distance to the 1 s waypoint the plan gives no heading: the ego keeps its yaw.
+MIN_HEADING_CHORD = 0.5  # metres
+
+
+class StageRunner(Protocol):
+    """Runs one stage: feeds by input name -> outputs by output name (batch of one)."""
+
+    def run(self, stage: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
+
+
+def plan_trajectory(action: np.ndarray, cfg: ModelConfig) -> np.ndarray:
+    """The planned trajectory ``[P, 2]`` inside an action condition ``[Z]``."""
+    return action[2:2 + 2 * cfg.plan_steps].reshape(cfg.plan_steps, 2).astype(np.float64)
+
+
+def ego_motion(action: np.ndarray, cfg: ModelConfig) -> np.ndarray:
+    """The next ego pose ``(dx, dy, dyaw)`` in the current frame implied by a plan.
+
+    The position is the plan's first waypoint; the heading is the direction of the chord
+    to the second waypoint, which for a circular arc is exactly the heading at the first.
+    """
+    traj = plan_trajectory(action, cfg)
+    chord = traj[1]
+    dyaw = float(np.arctan2(chord[1], chord[0])) if np.hypot(*chord) >= MIN_HEADING_CHORD else 0.0
+    return np.array([traj[0, 0], traj[0, 1], dyaw])
+
+
+def next_ego_status(action: np.ndarray, motion: np.ndarray, status: np.ndarray, cfg: ModelConfig) -> np.ndarray:
+    """Ego status ``[vx, vy, ax, ay, yaw_rate]`` one step ahead, in the next ego frame.
+
+    Velocity: central difference of the plan around the first waypoint, rotated into the
+    next frame; acceleration: its change from the current velocity; yaw rate: dyaw / dt.
+    """
+    traj = plan_trajectory(action, cfg)
+    dt = cfg.dt
+    v_next = rotate(traj[1] / (2 * dt), -motion[2])
+    v_now = rotate(status[0:2].astype(np.float64), -motion[2])
+    return np.array([*v_next, *((v_next - v_now) / dt), motion[2] / dt], dtype=np.float32)
+
+
+@dataclass
+class RolloutResult:
+    """Everything one frame produced (arrays without the batch axis)."""
+
+    base: dict[str, np.ndarray]  # baseline head outputs
+    future: list[dict[str, np.ndarray]]  # per rollout step: dreamer outputs merged with FMP outputs
+    future_pose: np.ndarray  # [f, 3] predicted ego poses in the current ego frame (float64)
+    forecast_agent_anchor: np.ndarray  # [f, A, 11] forecast agents carried into the current ego frame
+    forecast_map_points: np.ndarray  # [f, M, Q, 2] forecast map carried into the current ego frame
+    refined_motion: dict[str, np.ndarray]  # motion refiner outputs
+    refined_plan: dict[str, np.ndarray]  # planning refiner outputs
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage (summed over steps)
+    reset: str | None = None  # why the cache was reset before this frame, if it was
+
+
+class Pipeline:
+    """The per-frame loop over one runner; holds the Instance Memory Queue across frames."""
+
+    def __init__(self, cfg: ModelConfig, runner: StageRunner):
+        self.cfg = cfg
+        self.runner = runner
+        self.history = InstanceMemoryQueue(cfg)
+        self.rollout = RolloutCache(cfg)
+        self.last_time: float | None = None
+
+    def reset(self) -> None:
+        """Forget the history (a scene cut)."""
+        self.history.reset()
+        self.last_time = None
+
+    def _run(self, stage: str, feeds: dict[str, np.ndarray], timings: dict[str, float]) -> dict[str, np.ndarray]:
+        names = CONTRACTS[stage].input_names
+        t0 = time.perf_counter()
+        out = self.runner.run(stage, {k: feeds[k] for k in names})
+        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+        return out
+
+    def _check_time(self, frame: Frame) -> str | None:
+        if self.last_time is None:
+            return None
+        gap = frame.timestamp - self.last_time
+        if gap <= 0:
+            raise FrameError("timestamp", f"{frame.timestamp:.3f} s does not follow the previous frame "
+                             f"({self.last_time:.3f} s); call reset() for a new scene")
+        if gap > MAX_FRAME_GAP:
+            self.reset()
+            return f"gap of {gap:.2f} s > {MAX_FRAME_GAP} s: cache reset"
+        return None
+
+    def step(self, frame: Frame) -> RolloutResult:
+        cfg, m = self.cfg, self.cfg.num_map
+        reset = self._check_time(frame)
+        timings: dict[str, float] = {}
+        current = frame_feeds(frame, cfg)
+        pose, now = frame.ego.pose, frame.timestamp
+        map_points = frame.map.points.astype(np.float64)
+        past = self.history.feeds(pose, now, frame.agents.track_id, map_points, frame.map.mask)
+        base = self._run("baseline_head", {**current, **past}, timings)
+        token_mask = np.concatenate([frame.agents.mask, frame.map.mask, [True]])
+        features = np.concatenate([base["planner_agent_feature"][0], base["planner_map_feature"][0],
+                                   base["planner_ego_feature"]], axis=0)
+        seed_rollout(self.history, self.rollout)
+        self.history.push(features, frame.agents.anchors, map_points, token_mask, frame.agents.track_id, pose, now)
+        self.last_time = now
+
+        # rollout: instances of the current step, in the current step's ego frame
+        state = {"agent_anchor": current["agent_anchor"], "agent_feature": base["planner_agent_feature"],
+                 "agent_score": current["agent_score"], "agent_mask": current["agent_mask"],
+                 "map_anchor": current["map_anchor"], "map_feature": base["planner_map_feature"],
+                 "map_score": current["map_score"], "map_mask": current["map_mask"],
+                 "ego_feature": base["planner_ego_feature"]}
+        action, status = base["action"], ego_status(frame)[None]
+        step_pose, step_time, step_features = pose, now, features
+        future, poses = [], []
+        for _ in range(cfg.future_steps):
+            motion = ego_motion(action[0], cfg)
+            past = self.rollout.feeds(step_pose, step_time)
+            dream = self._run("dreamer_step", {**state, "action": action,
+                                               "ego_motion": motion[None].astype(np.float32), **past}, timings)
+            self.rollout.push(step_features, state["agent_anchor"][0].astype(np.float64),
+                              state["map_anchor"][0].reshape(m, -1, 2).astype(np.float64), token_mask,
+                              frame.agents.track_id, step_pose, step_time)
+            step_pose, step_time = compose_pose(step_pose, motion), step_time + cfg.dt
+            status = next_ego_status(action[0], motion, status[0], cfg)[None]
+            state = {"agent_anchor": dream["next_agent_anchor"], "agent_feature": dream["next_agent_feature"],
+                     "agent_score": dream["next_agent_score"], "agent_mask": current["agent_mask"],
+                     "map_anchor": dream["next_map_anchor"], "map_feature": dream["next_map_feature"],
+                     "map_score": dream["next_map_score"], "map_mask": current["map_mask"],
+                     "ego_feature": dream["next_ego_feature"]}
+            past = self.rollout.feeds(step_pose, step_time)
+            fmp = self._run("future_planner", {**state, "ego_status": status, "command": current["command"],
+                                               **past}, timings)
+            state.update(agent_feature=fmp["planner_agent_feature"], map_feature=fmp["planner_map_feature"],
+                         ego_feature=fmp["planner_ego_feature"])
+            step_features = np.concatenate([fmp["planner_agent_feature"][0], fmp["planner_map_feature"][0],
+                                            fmp["planner_ego_feature"]], axis=0)
+            action = fmp["action"]
+            future.append({**dream, **fmp, "features": step_features})
+            poses.append(relative_pose(pose, step_pose))
+
+        # refiners: the predicted frames as context, carried into the current ego frame
+        future_pose = np.stack(poses)  # [f, 3]
+        fut_anchor = np.stack([transform_anchors(s["next_agent_anchor"][0], p) for s, p in zip(future, future_pose)])
+        fut_map = np.stack([to_parent(s["next_map_anchor"][0].reshape(m, -1, 2), p) for s, p in zip(future, future_pose)])
+        context = {"future_feature": np.stack([s["features"] for s in future])[None],
+                   "future_mask": np.broadcast_to(token_mask, (cfg.future_steps, token_mask.size))[None],
+                   "future_agent_anchor": fut_anchor[None].astype(np.float32),
+                   "future_pose": future_pose[None].astype(np.float32)}
+        cur_state = {**current, "agent_feature": base["planner_agent_feature"],
+                     "map_feature": base["planner_map_feature"], "ego_feature": base["planner_ego_feature"]}
+        refined_motion = self._run("motion_refiner", {**cur_state, **context}, timings)
+        refined_plan = self._run("planning_refiner", {**cur_state, **context}, timings)
+        return RolloutResult(base=base, future=future, future_pose=future_pose, forecast_agent_anchor=fut_anchor,
+                             forecast_map_points=fut_map, refined_motion=refined_motion, refined_plan=refined_plan,
+                             timings=timings, reset=reset)

@@ -1,0 +1,58 @@
+"""onnxruntime sessions of the exported stages, checked against the manifest at load."""
+from __future__ import annotations
+
+import numpy as np
+import onnxruntime as ort
+
+from .contracts import CONTRACTS
+from .errors import ArtifactError
+from .manifest import Manifest
+
+_ORT_TYPES = {"float32": "tensor(float)", "int64": "tensor(int64)", "bool": "tensor(bool)"}
+
+
+def session_options(threads: int | None = None, arena: bool = True) -> ort.SessionOptions:
+    """Sequential execution, full graph optimisation, ``threads`` intra-op threads (None: all cores)."""
+    opts = ort.SessionOptions()
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.intra_op_num_threads = threads or 0
+    opts.inter_op_num_threads = 1
+    opts.enable_cpu_mem_arena = arena
+    opts.log_severity_level = 3
+    return opts
+
+
+class OrtRunner:
+    """One onnxruntime session per stage; a stage without a graph of ``precision`` falls back to fp32."""
+
+    def __init__(self, manifest: Manifest, precision: str = "fp32", threads: int | None = None, arena: bool = True):
+        if precision not in manifest.precisions:
+            raise ArtifactError(str(manifest.folder / "manifest.json"), "stages",
+                                f"no {precision} graphs (have {list(manifest.precisions)}); export with "
+                                f"--precision {precision}")
+        cfg = manifest.config
+        opts = session_options(threads, arena)
+        self.sessions: dict[str, ort.InferenceSession] = {}
+        self.files: dict[str, str] = {}
+        for stage, contract in CONTRACTS.items():
+            p = precision if stage in manifest.data["stages"][precision] else "fp32"
+            file = manifest.stage_file(stage, p)
+            try:
+                sess = ort.InferenceSession(str(file), opts, providers=["CPUExecutionProvider"])
+            except Exception as exc:  # onnxruntime raises its own exception types
+                raise ArtifactError(str(file), "onnx", f"onnxruntime cannot load it: {exc}") from exc
+            for side, specs, nodes in (("input", contract.inputs, sess.get_inputs()),
+                                       ("output", contract.outputs, sess.get_outputs())):
+                got = [(n.name, list(n.shape), n.type) for n in nodes]
+                want = [(t.name, list(t.resolve(cfg)), _ORT_TYPES[t.dtype]) for t in specs]
+                if got != want:
+                    diff = next(((g, w) for g, w in zip(got, want) if g != w), (got, want))
+                    raise ArtifactError(str(file), f"{side}s", f"graph has {diff[0]}, the contract says {diff[1]}")
+            self.sessions[stage] = sess
+            self.files[stage] = str(file)
+        self.output_names = {s: list(c.output_names) for s, c in CONTRACTS.items()}
+
+    def run(self, stage: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = self.sessions[stage].run(self.output_names[stage], feeds)
+        return dict(zip(self.output_names[stage], out))

@@ -1,0 +1,174 @@
+"""Export of the tiny config: graphs, manifest, determinism, the validation ladder, broken artifacts."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+
+from conftest import NUSCENES  # noqa: E402
+from sparseworld.export.artifacts import FAILED, export_artifacts  # noqa: E402
+from sparseworld.export.onnx_export import export_stage  # noqa: E402
+from sparseworld.export.validate import RecordingRunner, run_ladder, validation_sequences  # noqa: E402
+from sparseworld.models.runner import TorchRunner  # noqa: E402
+from sparseworld.models.stages import build_stages  # noqa: E402
+from sparseworld.runtime.config import get_config  # noqa: E402
+from sparseworld.runtime.contracts import CONTRACTS  # noqa: E402
+from sparseworld.runtime.errors import ArtifactError  # noqa: E402
+from sparseworld.runtime.manifest import MANIFEST, check_manifest, load_manifest, sha256_file  # noqa: E402
+from sparseworld.runtime.rollout import Pipeline  # noqa: E402
+from sparseworld.runtime.sessions import OrtRunner  # noqa: E402
+
+CFG = get_config("tiny")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    out = tmp_path_factory.mktemp("artifacts")
+    stages = build_stages(CFG, seed=0)
+    result = export_artifacts(CFG, stages, out, [NUSCENES], {"random_init": 0}, val_scenes=1, val_frames=4,
+                              log=lambda s: None)
+    return out, stages, result
+
+
+@pytest.fixture(scope="module")
+def sequences():
+    return validation_sequences(CFG, [NUSCENES], scenes=1, frames=4)
+
+
+def test_export_passes_the_ladder_and_writes_the_manifest(exported):
+    out, _, result = exported
+    assert result.passed, result.table
+    manifest = load_manifest(out)
+    v = manifest.data["validation"]["fp32"]
+    assert v["passed"] and v["drift_agents_m"][-1] <= 1e-3
+    assert all(frac == 1.0 for frac in v["agreement"].values())
+    assert set(manifest.data["stages"]["fp32"]) == set(CONTRACTS)
+    for key in ("torch", "onnx", "onnxruntime", "sparseworld"):
+        assert manifest.data["versions"][key]
+    assert "baseline_head" in result.table and "pass" in result.table
+
+
+def test_every_graph_is_static_tagged_and_free_of_control_flow(exported):
+    out, _, _ = exported
+    for stage in CONTRACTS:
+        model = onnx.load(str(out / f"{stage}.onnx"))
+        onnx.checker.check_model(model, full_check=True)
+        ops = {n.op_type for n in model.graph.node}
+        assert not ops & {"If", "Loop", "Scan"}
+        assert "LayerNormalization" in ops
+        assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+        meta = {p.key: p.value for p in model.metadata_props}
+        assert meta["sparseworld.stage"] == stage and meta["sparseworld.manifest_format"] == "1"
+        for value in list(model.graph.input) + list(model.graph.output):
+            assert all(d.HasField("dim_value") for d in value.type.tensor_type.shape.dim), value.name
+
+
+def test_manifest_lists_every_input_the_runtime_feeds(exported, sequences):
+    out, stages, _ = exported
+    manifest = load_manifest(out)
+    recorder = RecordingRunner(TorchRunner(stages))
+    pipe = Pipeline(CFG, recorder)
+    for frame in sequences[0][:2]:
+        pipe.step(frame)
+    seen = {}
+    for stage, feeds, _ in recorder.calls:
+        seen[stage] = [{"name": k, "shape": list(v.shape), "dtype": str(v.dtype)} for k, v in feeds.items()]
+    for stage, entry in manifest.data["stages"]["fp32"].items():
+        listed = [{k: t[k] for k in ("name", "shape", "dtype")} for t in entry["inputs"]]
+        assert seen[stage] == listed, stage
+        assert all(t["meaning"] and t["frame"] for t in entry["inputs"] + entry["outputs"])
+    # the manifest round-trips
+    again = check_manifest(out, json.loads((out / MANIFEST).read_text()))
+    assert again.config == CFG
+
+
+def test_export_is_byte_identical(tmp_path):
+    stages = build_stages(CFG, seed=0)
+    for stage in ("planning_refiner", "dreamer_step"):
+        export_stage(stages[stage], CFG, tmp_path / "a.onnx")
+        export_stage(build_stages(CFG, seed=0)[stage], CFG, tmp_path / "b.onnx")
+        assert sha256_file(tmp_path / "a.onnx") == sha256_file(tmp_path / "b.onnx"), stage
+
+
+def _copy(out, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(out, dst)
+    return dst, json.loads((dst / MANIFEST).read_text())
+
+
+def test_a_perturbed_weight_fails_validation(exported, tmp_path, sequences):
+    out, stages, _ = exported
+    dst, data = _copy(out, tmp_path)
+    path = dst / "dreamer_step.onnx"
+    model = onnx.load(str(path))
+    weights = {i for n in model.graph.node if n.op_type in ("MatMul", "Gemm") for i in n.input}
+    init = max((t for t in model.graph.initializer if t.name in weights), key=lambda t: np.prod(t.dims))
+    w = onnx.numpy_helper.to_array(init).copy()
+    w.flat[0] += 0.5  # one weight of the largest matrix
+    init.CopyFrom(onnx.numpy_helper.from_array(w, init.name))
+    onnx.save(model, str(path))
+    data["stages"]["fp32"]["dreamer_step"]["sha256"] = sha256_file(path)
+    report = run_ladder(CFG, TorchRunner(stages), OrtRunner(check_manifest(dst, data)), sequences)
+    assert not report.passed
+    assert any(f.startswith("dreamer_step.") for f in report.failures)
+    assert not any(f.startswith("baseline_head.") for f in report.failures)
+
+
+def test_failed_export_leaves_no_manifest(tmp_path, monkeypatch):
+    import sparseworld.export.artifacts as artifacts
+
+    class Broken:
+        def __init__(self, *a, **k):
+            self.inner = OrtRunner(*a, **k)
+
+        def run(self, stage, feeds):
+            out = self.inner.run(stage, feeds)
+            return {k: v + 1.0 if v.dtype == np.float32 else v for k, v in out.items()}
+
+    monkeypatch.setattr(artifacts, "OrtRunner", Broken)
+    (tmp_path / MANIFEST).write_text("{}")  # a previous export's manifest must not survive
+    result = export_artifacts(CFG, build_stages(CFG), tmp_path, [NUSCENES], {"random_init": 0}, val_scenes=1,
+                              val_frames=2, log=lambda s: None)
+    assert not result.passed and "FAIL" in result.table
+    assert not (tmp_path / MANIFEST).exists() and (tmp_path / FAILED).exists()
+    with pytest.raises(ArtifactError, match="manifest.json: file: missing"):
+        load_manifest(tmp_path)
+
+
+@pytest.mark.parametrize("breakage,match", [
+    ("hash", r"dreamer_step\.onnx: sha256: does not match"),
+    ("version", r"manifest\.json: format_version: is 99"),
+    ("missing_stage", r"manifest\.json: stages\.fp32: missing stage\(s\) \['motion_refiner'\]"),
+    ("input_names", r"manifest\.json: stages\.fp32\.baseline_head\.inputs: differs"),
+    ("outside", r"manifest\.json: stages\.fp32\.planning_refiner\.file: '\.\./x\.onnx' points outside"),
+    ("truncated", r"future_planner\.onnx: onnx: onnxruntime cannot load it"),
+    ("config_key", r"manifest\.json: config: model config: unknown keys \['bogus'\]"),
+])
+def test_broken_artifacts_are_refused_naming_file_and_field(exported, tmp_path, breakage, match):
+    out, _, _ = exported
+    dst, data = _copy(out, tmp_path)
+    fp32 = data["stages"]["fp32"]
+    if breakage == "hash":
+        (dst / "dreamer_step.onnx").write_bytes((dst / "dreamer_step.onnx").read_bytes() + b"\0")
+    elif breakage == "version":
+        data["format_version"] = 99
+    elif breakage == "missing_stage":
+        del fp32["motion_refiner"]
+    elif breakage == "input_names":
+        fp32["baseline_head"]["inputs"][0]["name"] = "anchors"
+    elif breakage == "outside":
+        fp32["planning_refiner"]["file"] = "../x.onnx"
+    elif breakage == "truncated":
+        blob = (dst / "future_planner.onnx").read_bytes()
+        (dst / "future_planner.onnx").write_bytes(blob[: len(blob) // 3])
+        fp32["future_planner"]["sha256"] = sha256_file(dst / "future_planner.onnx")
+    elif breakage == "config_key":
+        data["config"]["bogus"] = 1
+    (dst / MANIFEST).write_text(json.dumps(data))
+    with pytest.raises(ArtifactError, match=match):
+        OrtRunner(load_manifest(dst))
