@@ -3,6 +3,9 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
+# torch is pinned to the CPU build that lies on our machines' disk (an unpinned torch pulls
+# a multi-GB CUDA build); elsewhere any torch >= 2.4 works.
+TORCH ?= torch==2.13.0
 
 .PHONY: demo test clean
 
@@ -10,20 +13,18 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip "setuptools>=77" wheel
 
-$(VENV)/.runtime: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install -q -e ".[viz]"
-	touch $@
-
-# torch is pinned to the CPU build that lies on our machines' disk (an unpinned torch pulls
-# a multi-GB CUDA build); elsewhere any torch >= 2.4 works.
-TORCH ?= torch==2.13.0
-
 $(VENV)/.dev: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q "$(TORCH)"
 	$(BIN)/python -m pip install -q -e ".[dev]"
 	touch $@
 
-demo: $(VENV)/.runtime
+$(VENV)/.demo: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -q "$(TORCH)"
+	$(BIN)/python -m pip install -q -e ".[train,viz]"
+	touch $@
+
+# the demo exports the shipped checkpoint once (PyTorch), then runs the torch-free runtime
+demo: $(VENV)/.demo
 	$(BIN)/sparseworld demo
 
 test: $(VENV)/.dev

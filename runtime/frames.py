@@ -357,3 +357,30 @@ def stack_sets(sets: list):
     """Stack AgentSets (or MapSets) along a new leading axis; ``dropped`` becomes an array."""
     cls = type(sets[0])
     return cls(**{f.name: np.stack([getattr(s, f.name) for s in sets]) for f in fields(cls)})
+
+
+def _resize(s, capacity: int):
+    """A slot set cut or padded to ``capacity`` slots (slots are sorted by score: the best stay)."""
+    n = s.mask.shape[-1]
+    kept = int(s.mask[capacity:].sum()) if n > capacity else 0
+    out = {}
+    for f in fields(type(s)):
+        v = getattr(s, f.name)
+        if f.name == "dropped":
+            continue
+        if n >= capacity:
+            out[f.name] = v[:capacity].copy()
+        else:
+            pad = np.full((capacity - n, *v.shape[1:]), -1 if f.name == "track_id" else 0, dtype=v.dtype)
+            out[f.name] = np.concatenate([v, pad])
+    return type(s)(**out, dropped=s.dropped + kept)
+
+
+def resize_frame(frame: Frame, num_agents: int, num_map: int) -> Frame:
+    """The frame with its agent and map slots cut or padded to other capacities (drops counted).
+
+    Ground truth is slot-aligned with the original capacities, so it is not carried over.
+    """
+    return Frame(scene_id=frame.scene_id, step=frame.step, timestamp=frame.timestamp,
+                 agents=_resize(frame.agents, num_agents), map=_resize(frame.map, num_map), ego=frame.ego,
+                 gt=None, perception=frame.perception)

@@ -62,3 +62,71 @@ def draw_frame(frame: Frame, path: str | Path, title: str | None = None) -> Path
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+_CANDIDATE_COLOURS = {"base": "tab:gray", "future": "tab:cyan", "refined": "tab:olive"}
+
+
+def draw_step(frame: Frame, result, path: str | Path) -> Path:
+    """Draw one runtime step: agents and map now, forecasts fading with time, refined motion
+    (best mode bold), the three ego candidates with collisions marked, the selected plan."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 7))
+    f = result.forecast_agents.mask.shape[0]
+    for h in range(f):
+        alpha = 0.5 * (1 - h / f) + 0.1
+        fm = result.forecast_map
+        for pts in fm.points[h][fm.mask[h]]:
+            ax.plot(pts[:, 0], pts[:, 1], color="0.6", lw=0.8, alpha=alpha)
+        fa = result.forecast_agents
+        for anc in fa.anchors[h][fa.mask[h]]:
+            l, w = np.exp(anc[3:5])
+            _box(ax, anc[0], anc[1], np.arctan2(anc[6], anc[7]), l, w, color="tab:purple", lw=0.6, alpha=alpha)
+    m = frame.map
+    for pts, c in zip(m.points[m.mask], m.cls[m.mask]):
+        ax.plot(pts[:, 0], pts[:, 1], color=_MAP_COLOURS[MAP_CLASSES[c]], lw=1.5)
+    a = frame.agents
+    motion = result.motion_refined
+    for i in np.flatnonzero(a.mask):
+        anc = a.anchors[i]
+        l, w = np.exp(anc[3:5])
+        _box(ax, anc[0], anc[1], np.arctan2(anc[6], anc[7]), l, w, color=_AGENT_COLOURS[AGENT_CLASSES[a.cls[i]]],
+             lw=1.0)
+        best = int(motion.scores[i].argmax())
+        for k, traj in enumerate(motion.trajs[i]):
+            ax.plot(traj[:, 0], traj[:, 1], color="tab:pink", lw=1.2 if k == best else 0.3,
+                    alpha=0.9 if k == best else 0.4)
+    e = frame.ego
+    _box(ax, e.center_offset, 0.0, 0.0, e.size[0], e.size[1], color="black", lw=2.0)
+    sel = result.selection
+    for name, cand in sel.candidates.items():
+        traj = cand.trajectory
+        ax.plot(traj[:, 0], traj[:, 1], ".-", color=_CANDIDATE_COLOURS[name], lw=1.2,
+                label=f"{name}: SCL {cand.scl:.2f}{' collides' if cand.collides else ''}")
+        hit = traj[cand.collision_steps]
+        ax.plot(hit[:, 0], hit[:, 1], "x", color="red", ms=9, mew=2)
+    ax.plot(sel.adjusted[:, 0], sel.adjusted[:, 1], "o-", color="black", lw=2.0, ms=3,
+            label=f"selected: {sel.selected} + adjustment")
+    ax.set_aspect("equal")
+    ax.set_xlim(-30, 50)
+    ax.set_ylim(-40, 40)
+    ax.set_xlabel("x forward (m)")
+    ax.set_ylabel("y left (m)")
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title(f"{frame.scene_id} t={frame.timestamp:.1f} s: {a.count} agents, forecasts to "
+                 f"{f * 0.5:.1f} s (fading), motion of the refiner", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def write_gif(pngs: list[Path], path: str | Path, ms_per_frame: int = 400) -> Path:
+    """An animated GIF of PNG pictures (Pillow, which matplotlib brings)."""
+    from PIL import Image
+
+    frames = [Image.open(p).convert("P", palette=Image.ADAPTIVE) for p in pngs]
+    path = Path(path)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=ms_per_frame, loop=0)
+    return path

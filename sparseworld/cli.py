@@ -9,8 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sparseworld import __version__
-from sparseworld.paths import shipped_scenes
+from sparseworld import __version__, cmd_demo, cmd_export, cmd_run
 from sparseworld.runtime.errors import SparseWorldError
 
 _EPILOG = """\
@@ -155,17 +154,9 @@ _PLANNED = {
     "train": ("train the PyTorch stages on real and SUMO scenes",
               "Staged training (baseline head, world model, refiners with the Safety-Critical Loss) "
               "into a safetensors checkpoint."),
-    "export": ("export each stage to ONNX with a manifest and a validation ladder",
-               "One ONNX graph per stage plus manifest.json; parity of onnxruntime against PyTorch "
-               "per stage, over a 4-step rollout, and on decisions."),
-    "run": ("stream scenes through the torch-free runtime",
-            "Frames of every scene through the exported stages, Adaptive Trajectory Selection, "
-            "results as JSONL and bird's-eye-view pictures."),
     "bench": ("the paper's efficiency table, measured on this machine",
               "Latency (p50/p90/p99) and memory of the baseline head, the 4-frame generation, the "
               "refiners and trajectory selection, side by side with PyTorch."),
-    "demo": ("the main job: summarise the shipped scenes (later: export and run the shipped model)",
-             "Checks every shipped scene folder and prints their summary tables."),
 }
 
 
@@ -173,15 +164,6 @@ def _cmd_planned(args: argparse.Namespace) -> int:
     print(f"sparseworld {args.command}: not available in this version yet ({_PLANNED[args.command][1]})",
           file=sys.stderr)
     return 2
-
-
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from sparseworld.datacheck import check_folders
-    root = shipped_scenes()
-    folders = [args.scenes] if args.scenes else sorted({p.parent for p in root.glob("**/*.pkl")})
-    if not folders:
-        raise SystemExit(f"sparseworld demo: no shipped scenes under {root}; pass --scenes DIR")
-    return check_folders(folders)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -192,16 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sparseworld {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_data(sub)
+    cmd_export.add_parser(sub)
+    cmd_run.add_parser(sub)
+    cmd_demo.add_parser(sub)
     _add_eval(sub)
     for name, (summary, detail) in _PLANNED.items():
         p = sub.add_parser(name, help=summary, description=f"{summary[0].upper()}{summary[1:]}. {detail}")
-        if name == "demo":
-            p.add_argument("--scenes", type=Path, default=None,
-                           help="a scene folder (default: every folder of the shipped scenes, "
-                                "../shared/data/scenarios or $SPARSEWORLD_SCENES)")
-            p.set_defaults(func=_cmd_demo)
-        else:
-            p.set_defaults(func=_cmd_planned)
+        p.set_defaults(func=_cmd_planned)
     return parser
 
 

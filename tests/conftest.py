@@ -28,6 +28,22 @@ def raw(raw_nuscenes) -> dict:
     return copy.deepcopy(raw_nuscenes)
 
 
+@pytest.fixture(scope="session")
+def tiny_artifacts(tmp_path_factory):
+    """The tiny config (seeded random weights) exported once per session: (folder, stages, export result)."""
+    pytest.importorskip("torch")
+    from sparseworld.export.artifacts import export_artifacts
+    from sparseworld.models.stages import build_stages
+    from sparseworld.runtime.config import get_config
+
+    cfg = get_config("tiny")
+    out = tmp_path_factory.mktemp("artifacts")
+    stages = build_stages(cfg, seed=0)
+    result = export_artifacts(cfg, stages, out, [NUSCENES], {"random_init": 0}, val_scenes=1, val_frames=4,
+                              log=lambda s: None)
+    return out, stages, result
+
+
 def shipped_files() -> list[Path]:
     return sorted(SCENES.glob("**/*.pkl"))
 

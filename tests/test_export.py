@@ -27,12 +27,8 @@ CFG = get_config("tiny")
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    out = tmp_path_factory.mktemp("artifacts")
-    stages = build_stages(CFG, seed=0)
-    result = export_artifacts(CFG, stages, out, [NUSCENES], {"random_init": 0}, val_scenes=1, val_frames=4,
-                              log=lambda s: None)
-    return out, stages, result
+def exported(tiny_artifacts):
+    return tiny_artifacts
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,30 @@
+"""The runtime as a predictor of the evaluation harness (``sparseworld eval --predictor runtime``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .frames import Frame, resize_frame
+from .predictions import Prediction
+from .runtime import Runtime, to_prediction
+
+
+class RuntimePredictor:
+    """Frames in scene order -> Predictions; resets at every new scene; fits frames to the model's slots."""
+
+    def __init__(self, runtime: Runtime, motion: str = "refined"):
+        self.runtime = runtime
+        self.motion = motion
+        self.scene: str | None = None
+
+    def __call__(self, frame: Frame) -> Prediction:
+        if frame.scene_id != self.scene:
+            self.runtime.reset()
+            self.scene = frame.scene_id
+        cfg = self.runtime.cfg
+        fitted = resize_frame(frame, cfg.num_agents, cfg.num_map)
+        return to_prediction(fitted, self.runtime.step(fitted), self.motion)
+
+
+def load_predictor(path: str | Path) -> RuntimePredictor:
+    """A predictor running exported artifacts (fp32) from ``path``."""
+    return RuntimePredictor(Runtime.from_artifacts(path))

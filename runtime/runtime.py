@@ -1,0 +1,138 @@
+"""The public runtime: ``Runtime.from_artifacts(path).step(frame) -> StepResult``.
+
+One call per 0.5 s keyframe: the frame loop of :mod:`.rollout` (baseline head, f-step
+Sparse Dreamer + FMP rollout over the instance caches, refiners) followed by Adaptive
+Trajectory Selection (:mod:`.selection`). ``reset()`` forgets the history at a scene cut;
+a timestamp gap over ``rollout.MAX_FRAME_GAP`` resets by itself and says so in
+``StepResult.reset``. A runtime holds per-scene state: use one per stream and call it from
+one thread at a time.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import ModelConfig
+from .frames import AgentSet, Frame, MapSet, stack_sets
+from .geometry import to_parent
+from .manifest import Manifest, load_manifest
+from .predictions import EgoPlan, MotionForecast, Prediction, plan_from
+from .rollout import Pipeline, RolloutResult, StageRunner, plan_trajectory
+from .selection import Selection, forecast_boxes, select_trajectory
+from .sessions import OrtRunner
+from .spec import FORECAST_STEPS
+
+
+@dataclass
+class StepResult:
+    """What one frame gives back. Positions are in the frame's (current) ego frame."""
+
+    scene_id: str
+    timestamp: float
+    forecast_agents: AgentSet  # stacked [f, A]: forecast boxes at t + 0.5 s .. t + f * 0.5 s
+    forecast_map: MapSet  # stacked [f, M]
+    future_pose: np.ndarray  # [f, 3] predicted ego poses
+    motion_base: MotionForecast  # baseline head
+    motion_refined: MotionForecast  # motion refiner
+    selection: Selection  # the three candidates with SCL and collision flags, the selected one
+    timings_ms: dict[str, float] = field(default_factory=dict)  # per stage, ats, host, total
+    reset: str | None = None
+
+    @property
+    def plan(self) -> np.ndarray:
+        """The selected and adjusted ego plan ``[P, 2]``."""
+        return self.selection.adjusted
+
+
+def future_trajectory(rollout: RolloutResult, cfg: ModelConfig) -> np.ndarray:
+    """The ``future`` candidate: the rollout's predicted ego positions, continued by the last FMP plan."""
+    steps = min(cfg.future_steps, cfg.plan_steps)
+    head = rollout.future_pose[:steps, :2]
+    rest = cfg.plan_steps - steps
+    if rest == 0:
+        return head
+    last_plan = plan_trajectory(rollout.future[steps - 1]["action"][0], cfg)[:rest]
+    return np.concatenate([head, to_parent(last_plan, rollout.future_pose[steps - 1])])
+
+
+class Runtime:
+    """The frame loop plus trajectory selection over any stage runner (onnxruntime or PyTorch)."""
+
+    def __init__(self, cfg: ModelConfig, runner: StageRunner, manifest: Manifest | None = None):
+        self.cfg = cfg
+        self.manifest = manifest
+        self.pipeline = Pipeline(cfg, runner)
+
+    @classmethod
+    def from_artifacts(cls, path: str | Path, threads: int | None = None, precision: str = "fp32",
+                       arena: bool = True) -> "Runtime":
+        """Load exported artifacts: the manifest and every file are checked before any session starts."""
+        manifest = load_manifest(path)
+        return cls(manifest.config, OrtRunner(manifest, precision, threads, arena), manifest)
+
+    def reset(self) -> None:
+        """Forget the history (call at a scene cut)."""
+        self.pipeline.reset()
+
+    def step(self, frame: Frame) -> StepResult:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        r = self.pipeline.step(frame)
+        t_ats = time.perf_counter()
+        a = frame.agents
+        motions = {"base": r.base, "refined": r.refined_motion}
+        forecasts = [forecast_boxes(o["motion"][0], o["motion_score"][0], a.anchors, a.score, a.mask, cfg.plan_steps)
+                     for o in motions.values()]
+        candidates = {"base": plan_trajectory(r.base["action"][0], cfg), "future": future_trajectory(r, cfg),
+                      "refined": plan_trajectory(r.refined_plan["action"][0], cfg)}
+        selection = select_trajectory(candidates, forecasts, (float(frame.ego.size[0]), float(frame.ego.size[1])),
+                                      frame.ego.center_offset)
+        t_end = time.perf_counter()
+        timings = {k: v * 1e3 for k, v in r.timings.items()}
+        timings["ats"] = (t_end - t_ats) * 1e3
+        timings["total"] = (t_end - t0) * 1e3
+        timings["host"] = timings["total"] - timings["ats"] - sum(r.timings.values()) * 1e3
+        f = cfg.future_steps
+        forecast_agents = AgentSet(anchors=r.forecast_agent_anchor.astype(np.float32),
+                                   cls=np.broadcast_to(a.cls, (f, len(a.cls))).copy(),
+                                   track_id=np.broadcast_to(a.track_id, (f, len(a.cls))).copy(),
+                                   score=np.stack([s["next_agent_score"][0] for s in r.future]),
+                                   mask=np.broadcast_to(a.mask, (f, len(a.mask))).copy(), dropped=np.zeros(f, int))
+        m = frame.map
+        forecast_map = MapSet(points=r.forecast_map_points.astype(np.float32),
+                              cls=np.broadcast_to(m.cls, (f, len(m.cls))).copy(),
+                              score=np.stack([s["next_map_score"][0] for s in r.future]),
+                              mask=np.broadcast_to(m.mask, (f, len(m.mask))).copy(), dropped=np.zeros(f, int))
+        return StepResult(frame.scene_id, frame.timestamp, forecast_agents, forecast_map, r.future_pose,
+                          MotionForecast(r.base["motion"][0], r.base["motion_score"][0]),
+                          MotionForecast(r.refined_motion["motion"][0], r.refined_motion["motion_score"][0]),
+                          selection, timings, r.reset)
+
+
+def to_prediction(frame: Frame, result: StepResult, motion: str = "refined") -> Prediction:
+    """The evaluation harness's per-frame structure (horizons beyond the rollout are masked)."""
+    f = result.forecast_agents.mask.shape[0]
+    agents, maps = [], []
+    for h in range(FORECAST_STEPS):
+        src_a = result.forecast_agents if h < f else None
+        src_m = result.forecast_map if h < f else None
+        agents.append(_horizon(src_a, h, frame.agents))
+        maps.append(_horizon(src_m, h, frame.map))
+    sel = result.selection
+    plan: EgoPlan = plan_from(base=sel.candidates["base"].trajectory, future=sel.candidates["future"].trajectory,
+                              refined=sel.candidates["refined"].trajectory, selected=sel.adjusted)
+    chosen = result.motion_refined if motion == "refined" else result.motion_base
+    return Prediction(agents=frame.agents, future_agents=stack_sets(agents), map=frame.map,
+                      future_map=stack_sets(maps), motion=chosen, plan=plan)
+
+
+def _horizon(stacked, h: int, like):
+    """Horizon ``h`` of a stacked set, or an empty set shaped like ``like`` when not forecast."""
+    cls = type(like)
+    if stacked is None:
+        empty = {k: np.zeros_like(v) for k, v in vars(like).items() if isinstance(v, np.ndarray)}
+        return cls(**empty, dropped=0)
+    return cls(**{k: v[h] for k, v in vars(stacked).items() if k != "dropped"}, dropped=0)

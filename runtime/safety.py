@@ -1,0 +1,137 @@
+"""Safety geometry with python-fcl: collisions, Safety Adjustment Vectors (SAV), the SCL value.
+
+Boxes are ``(x, y, yaw, length, width)`` rows in the ego frame (float64). They become fcl
+boxes that are tall prisms, so that penetration is always resolved in the ground plane.
+
+SAV of one ego trajectory (``tau [P, 2]`` of the ego reference point) against agent
+boxes ``[P, K, 5]``: at step t the ego box sits at ``tau_t`` plus ``center_offset`` along
+its heading ``psi_t`` (:func:`trajectory_headings`). For every agent box, ``d_k`` is the
+signed distance (fcl distance when disjoint; minus the penetration depth from fcl's
+signed-distance query when overlapping) and ``n_k`` the unit vector pushing the ego away
+(disjoint: from the agent's nearest point to the ego's; overlapping: along the minimum
+translation). Then ``v_t = sum_{k: d_k < theta} (theta - d_k) n_k`` — the first-order
+minimum perturbation that puts the ego at least theta from every agent — and
+``SCL = sum_t ||v_t|| / #{t : v_t != 0}`` (0 when no step needs adjusting). The PyTorch
+twin used in training (``models/training/scl.py``) implements the same definition.
+"""
+from __future__ import annotations
+
+import fcl
+import numpy as np
+
+THETA = 0.5  # metres of clearance the adjustment asks for
+MIN_HEADING_STEP = 0.2  # metres: shorter steps keep the previous heading
+_PRISM_HEIGHT = 100.0
+
+
+def trajectory_headings(traj: np.ndarray, start: np.ndarray | None = None, start_yaw: np.ndarray | float = 0.0) -> np.ndarray:
+    """Heading at each waypoint of ``traj [..., P, 2]``: the direction from the previous waypoint
+    (``start``, default the origin, before the first); a step shorter than MIN_HEADING_STEP keeps
+    the previous heading (``start_yaw`` before the first move)."""
+    traj = np.asarray(traj, dtype=np.float64)
+    start = np.zeros(traj.shape[:-2] + (1, 2)) if start is None else np.asarray(start, np.float64)[..., None, :]
+    steps = np.diff(np.concatenate([start, traj], axis=-2), axis=-2)
+    moving = np.hypot(steps[..., 0], steps[..., 1]) >= MIN_HEADING_STEP
+    raw = np.arctan2(steps[..., 1], steps[..., 0])
+    idx = np.arange(traj.shape[-2])
+    last = np.maximum.accumulate(np.where(moving, idx, -1), axis=-1)  # last moving step so far
+    carried = np.take_along_axis(raw, np.maximum(last, 0), axis=-1)
+    return np.where(last >= 0, carried, np.asarray(start_yaw, np.float64)[..., None])
+
+
+def ego_boxes(traj: np.ndarray, size: tuple[float, float], center_offset: float) -> np.ndarray:
+    """Ego boxes ``[P, 5]`` along a trajectory of its reference point."""
+    yaw = trajectory_headings(traj)
+    centre = np.asarray(traj, dtype=np.float64) + center_offset * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    return np.column_stack([centre, yaw, np.full(len(yaw), size[0]), np.full(len(yaw), size[1])])
+
+
+def _transform(box: np.ndarray) -> fcl.Transform:
+    c, s = np.cos(box[2]), np.sin(box[2])
+    return fcl.Transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.array([box[0], box[1], 0.0]))
+
+
+def _object(box: np.ndarray) -> fcl.CollisionObject:
+    return fcl.CollisionObject(fcl.Box(box[3], box[4], _PRISM_HEIGHT), _transform(box))
+
+
+_DISTANCE = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
+
+
+def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> tuple[float, np.ndarray]:
+    """``(d, n)``: signed distance and the unit push direction of the ego (see module docstring).
+
+    Boxes that just touch have no nearest-point direction: the push then runs from the
+    agent's centre to the ego's.
+    """
+    res = fcl.DistanceResult()
+    d = fcl.distance(ego, agent, _DISTANCE, res)
+    p_ego, p_agent = (np.asarray(p[:2], dtype=np.float64) for p in res.nearest_points)
+    push = p_ego - p_agent if d >= 0 else p_agent - p_ego
+    if np.hypot(*push) < 1e-9:
+        push = ego.getTranslation()[:2] - agent.getTranslation()[:2]
+    norm = np.hypot(*push)
+    return float(d), (push / norm if norm > 1e-12 else np.array([1.0, 0.0]))
+
+
+def _near(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
+    """Agents whose bounding circle comes within ``margin`` of the ego's (cheap broad filter)."""
+    r_ego = 0.5 * np.hypot(ego[3], ego[4])
+    r = 0.5 * np.hypot(agents[:, 3], agents[:, 4])
+    gap = np.hypot(agents[:, 0] - ego[0], agents[:, 1] - ego[1]) - r - r_ego
+    return np.flatnonzero(mask & (gap < margin))
+
+
+def sav_vectors(ego_xy: np.ndarray, ego_size: tuple[float, float], center_offset: float, agent_boxes: np.ndarray,
+                agent_mask: np.ndarray, theta: float = THETA) -> np.ndarray:
+    """Safety Adjustment Vectors ``[P, 2]`` of an ego trajectory against agent boxes ``[P, K, 5]``."""
+    ego = ego_boxes(ego_xy, ego_size, center_offset)
+    out = np.zeros((len(ego), 2))
+    for t, box in enumerate(ego):
+        near = _near(box, agent_boxes[t], agent_mask[t], theta)
+        if len(near) == 0:
+            continue
+        ego_obj = _object(box)
+        for k in near:
+            d, n = signed_distance(ego_obj, _object(agent_boxes[t, k]))
+            if d < theta:
+                out[t] += (theta - d) * n
+    return out
+
+
+def scl(vectors: np.ndarray) -> float:
+    """Safety-Critical Loss value: mean norm of the non-zero adjustment vectors (0 if none)."""
+    norms = np.linalg.norm(vectors, axis=-1)
+    active = norms > 0
+    return float(norms[active].sum() / active.sum()) if active.any() else 0.0
+
+
+class StepObstacles:
+    """Agent boxes of one forecast, one fcl broadphase manager per step, built once per frame.
+
+    Only agents that come within ``margin`` of one of the ``egos`` boxes (bounding circles)
+    are registered: the rest cannot collide with any candidate.
+    """
+
+    def __init__(self, boxes: np.ndarray, mask: np.ndarray, egos: np.ndarray, margin: float = THETA):
+        self.managers = []
+        for t in range(boxes.shape[0]):
+            near = np.zeros(boxes.shape[1], bool)
+            for ego in egos[:, t]:
+                near[_near(ego, boxes[t], mask[t], margin)] = True
+            objects = [_object(b) for b in boxes[t][near]]
+            manager = fcl.DynamicAABBTreeCollisionManager()
+            if objects:
+                manager.registerObjects(objects)
+            manager.setup()
+            self.managers.append((manager, objects))
+
+    def collisions(self, ego: np.ndarray) -> np.ndarray:
+        """Per step: does the ego box ``ego [P, 5]`` overlap any agent box?"""
+        hit = np.zeros(len(ego), bool)
+        for t, (manager, objects) in enumerate(self.managers):
+            if objects:
+                data = fcl.CollisionData()
+                manager.collide(_object(ego[t]), data, fcl.defaultCollisionCallback)
+                hit[t] = data.result.is_collision
+        return hit

@@ -1,0 +1,88 @@
+"""Adaptive Trajectory Selection (ATS): pick the safest ego plan and apply its adjustment.
+
+Candidates: the baseline head's plan (``base``), the ego path of the rollout (``future``:
+the predicted ego positions of the f steps, continued by the last FMP plan), and the
+planning refiner's plan (``refined``). Obstacles: every agent slot with a score of at
+least ``MIN_OBSTACLE_SCORE``, moved along its best motion mode, once with the baseline
+motion and once with the refined motion (oriented boxes with the agent's size; heading
+along its motion). For each candidate:
+
+- collision: does the ego box overlap an obstacle at any step, under either forecast
+  (python-fcl broadphase managers, one per step and forecast);
+- SAV and SCL (``runtime/safety.py``) under each forecast; the candidate keeps the worse
+  (higher-SCL) of the two, with its adjustment vectors.
+
+Rule: the collision-free candidate with the lowest SCL; ties go to ``refined``, then
+``base``, then ``future``. If every candidate collides, the lowest-SCL candidate is taken
+the same way and ``all_collide`` says so. The selected plan plus its adjustment vectors
+is the adjusted plan.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .safety import THETA, StepObstacles, ego_boxes, sav_vectors, scl, trajectory_headings
+
+CANDIDATES = ("base", "future", "refined")
+TIE_ORDER = ("refined", "base", "future")
+MIN_OBSTACLE_SCORE = 0.3
+
+
+@dataclass
+class CandidateReport:
+    name: str
+    trajectory: np.ndarray  # [P, 2] ego reference point, current ego frame
+    collides: bool
+    collision_steps: np.ndarray  # [P] bool, under either forecast
+    scl: float
+    sav: np.ndarray  # [P, 2] adjustment vectors of the worse forecast
+
+
+@dataclass
+class Selection:
+    candidates: dict[str, CandidateReport]
+    selected: str
+    adjusted: np.ndarray  # [P, 2] the selected plan plus its adjustment vectors
+    all_collide: bool
+    adjusted_collides: bool
+
+
+def forecast_boxes(motion: np.ndarray, motion_score: np.ndarray, anchors: np.ndarray, score: np.ndarray,
+                   mask: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Obstacle boxes ``[P, A, 5]`` and mask ``[P, A]`` from each agent's best motion mode."""
+    a = len(mask)
+    best = motion_score.argmax(-1)  # [A]
+    path = motion[np.arange(a), best, :steps].astype(np.float64)  # [A, P, 2]
+    yaw0 = np.arctan2(anchors[:, 6], anchors[:, 7]).astype(np.float64)
+    yaw = trajectory_headings(path, anchors[:, :2], yaw0)  # [A, P]
+    size = np.exp(anchors[:, 3:5].astype(np.float64))  # [A, 2]
+    boxes = np.concatenate([path, yaw[..., None], np.broadcast_to(size[:, None], (a, steps, 2))], -1)
+    keep = mask & (score >= MIN_OBSTACLE_SCORE)
+    return boxes.transpose(1, 0, 2), np.broadcast_to(keep, (steps, a))
+
+
+def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[np.ndarray, np.ndarray]],
+                      ego_size: tuple[float, float], center_offset: float, theta: float = THETA) -> Selection:
+    """Run ATS over ``candidates`` (name -> [P, 2]) against ``forecasts`` [(boxes, mask), ...]."""
+    trajs = {n: np.asarray(candidates[n], dtype=np.float64) for n in CANDIDATES}
+    egos = {n: ego_boxes(t, ego_size, center_offset) for n, t in trajs.items()}
+    obstacles = [StepObstacles(b, m, np.stack(list(egos.values()))) for b, m in forecasts]
+    reports = {}
+    for name in CANDIDATES:
+        traj, ego = trajs[name], egos[name]
+        steps = np.zeros(len(traj), bool)
+        for obs in obstacles:
+            steps |= obs.collisions(ego)
+        worst = max((sav_vectors(traj, ego_size, center_offset, b, m, theta) for b, m in forecasts), key=scl)
+        reports[name] = CandidateReport(name, traj, bool(steps.any()), steps, scl(worst), worst)
+    free = [n for n in TIE_ORDER if not reports[n].collides]
+    pool = free or list(TIE_ORDER)
+    selected = min(pool, key=lambda n: (reports[n].scl, TIE_ORDER.index(n)))
+    adjusted = reports[selected].trajectory + reports[selected].sav
+    adjusted_ego = ego_boxes(adjusted, ego_size, center_offset)
+    after = np.zeros(len(adjusted), bool)
+    for b, m in forecasts:
+        after |= StepObstacles(b, m, adjusted_ego[None]).collisions(adjusted_ego)
+    return Selection(reports, selected, adjusted, all_collide=not free, adjusted_collides=bool(after.any()))

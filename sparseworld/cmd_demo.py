@@ -1,0 +1,70 @@
+"""``sparseworld demo``: the main job on a fresh clone.
+
+Shipped checkpoint -> export into a cache folder (reused while its manifest names the same
+checkpoint hash and package version) -> run on the shipped nuScenes-mini scenes -> summary
+(per-stage latency, ATS choices, collisions avoided) and the paths of the pictures.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sparseworld import __version__
+from sparseworld.paths import cache_dir, shipped_checkpoint, shipped_scenes
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo", help="the main job: export the shipped model, run it on the shipped scenes, summarise",
+        description="Export the shipped trained checkpoint (cached under $SPARSEWORLD_CACHE or ~/.cache/"
+                    "sparseworld and reused while it matches), stream the shipped nuScenes-mini scenes through "
+                    "the torch-free runtime, and print per-stage latency, trajectory-selection choices, collisions "
+                    "avoided and the paths of the pictures.")
+    p.add_argument("--scenes", type=Path, nargs="+", default=None,
+                   help="scene folders (default: the shipped nuScenes-mini scenes)")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    p.add_argument("--every", type=int, default=8, help="draw every N-th frame (default 8)")
+    p.set_defaults(func=run)
+
+
+def cached_artifacts(checkpoint: Path, log=lambda s: print(s, file=sys.stderr)) -> Path:
+    """Export ``checkpoint`` into the cache unless an export of the same file and version is there."""
+    from sparseworld.runtime.errors import SparseWorldError
+    from sparseworld.runtime.manifest import MANIFEST, load_manifest, sha256_file
+
+    digest = sha256_file(checkpoint)
+    folder = cache_dir() / f"artifacts-{digest[:16]}"
+    try:
+        m = load_manifest(folder)
+        if m.data["weights"].get("sha256") == digest and m.data["versions"].get("sparseworld") == __version__:
+            log(f"reusing the export in {folder}")
+            return folder
+    except (SparseWorldError, KeyError, json.JSONDecodeError):
+        pass
+    from sparseworld.export.artifacts import export_artifacts
+    from sparseworld.cmd_export import load_stages
+
+    log(f"exporting {checkpoint} into {folder} (once; later runs reuse it)")
+    cfg, stages, weights = load_stages(checkpoint, False, None, 0)
+    result = export_artifacts(cfg, stages, folder, [shipped_scenes() / "nuscenes-mini"], weights, log=log)
+    print(result.table, file=sys.stderr)
+    if not result.passed or not (folder / MANIFEST).exists():
+        raise SparseWorldError(f"the export of {checkpoint} failed validation (see {folder})")
+    return folder
+
+
+def run(args: argparse.Namespace) -> int:
+    from sparseworld.cmd_run import print_summary, stream
+    from sparseworld.runtime.noise import NoiseConfig
+    from sparseworld.runtime.runtime import Runtime
+
+    checkpoint = shipped_checkpoint("small")
+    if not checkpoint.is_file():
+        print(f"sparseworld demo: the shipped checkpoint {checkpoint} is missing from this checkout", file=sys.stderr)
+        return 1
+    runtime = Runtime.from_artifacts(cached_artifacts(checkpoint))
+    scenes = args.scenes or [shipped_scenes() / "nuscenes-mini"]
+    print_summary(stream(runtime, scenes, args.out, args.every, NoiseConfig.camera_like(0)))
+    return 0

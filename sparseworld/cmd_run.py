@@ -1,0 +1,113 @@
+"""``sparseworld run``: stream scenes through the torch-free runtime; results and pictures."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="stream scenes through the torch-free runtime",
+        description="Stream every 2 Hz keyframe of every scene through the exported runtime (onnxruntime, no "
+                    "torch): rollout, refiners and Adaptive Trajectory Selection. Writes results.jsonl (one line "
+                    "per frame: candidates with SCL and collisions, the selected and adjusted plan, timings), "
+                    "a bird's-eye-view PNG every --every frames and an animated GIF per scene.")
+    p.add_argument("--artifacts", type=Path, required=True, help="folder written by `sparseworld export`")
+    p.add_argument("--scenes", type=Path, nargs="+", required=True, help="folders of ScenarioNet *.pkl scenes")
+    p.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    p.add_argument("--every", type=int, default=4, help="draw every N-th frame (0: no pictures; default 4)")
+    p.add_argument("--noise", choices=("oracle", "camera"), default="camera",
+                   help="perception stand-in for the runtime's inputs (default camera)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
+    p.add_argument("--precision", choices=("fp32", "int8"), default="fp32", help="graphs to run (default fp32)")
+    p.set_defaults(func=run)
+
+
+def frame_record(frame, result) -> dict:
+    """One JSON line of results for a frame."""
+    sel = result.selection
+    return {
+        "scene": frame.scene_id, "step": frame.step, "time": round(frame.timestamp, 3),
+        "agents": frame.agents.count, "map": frame.map.count,
+        "dropped": {"agents": frame.agents.dropped, "map": frame.map.dropped},
+        "selected": sel.selected, "all_collide": sel.all_collide, "adjusted_collides": sel.adjusted_collides,
+        "candidates": {n: {"scl": round(c.scl, 4), "collides": c.collides,
+                           "collision_steps": np.flatnonzero(c.collision_steps).tolist()}
+                       for n, c in sel.candidates.items()},
+        "plan": np.round(sel.adjusted, 3).tolist(),
+        "timings_ms": {k: round(v, 2) for k, v in result.timings_ms.items()},
+        "reset": result.reset,
+    }
+
+
+def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress: bool = True) -> dict:
+    """Run every keyframe of every scene; returns a summary (counts, latencies, paths)."""
+    from tqdm import tqdm
+
+    from sparseworld.runtime.frames import build_frame, keyframe_steps
+    from sparseworld.runtime.scenes import load_scene, scene_files
+
+    out.mkdir(parents=True, exist_ok=True)
+    files = [f for d in folders for f in scene_files(d)]
+    scenes = [load_scene(f) for f in files]
+    fcfg = runtime.cfg.frame_config(ground_truth=False)
+    steps = [keyframe_steps(s, fcfg) for s in scenes]
+    choices, timings, gifs, pngs_all = Counter(), [], [], []
+    avoided = all_collide = 0
+    with open(out / "results.jsonl", "w") as log, \
+            tqdm(total=sum(map(len, steps)), desc="run", unit="frame", disable=not progress, file=sys.stderr) as bar:
+        for scene, scene_steps in zip(scenes, steps):
+            runtime.reset()
+            pngs = []
+            for j, step in enumerate(scene_steps):
+                frame = build_frame(scene, int(step), fcfg, noise)
+                result = runtime.step(frame)
+                log.write(json.dumps(frame_record(frame, result)) + "\n")
+                sel = result.selection
+                choices[sel.selected] += 1
+                avoided += sel.candidates["refined"].collides and not sel.candidates[sel.selected].collides
+                all_collide += sel.all_collide
+                timings.append(result.timings_ms)
+                if every and j % every == 0:
+                    from sparseworld.bev import draw_step
+                    pngs.append(draw_step(frame, result, out / f"{scene.scene_id}_{j:03d}.png"))
+                bar.update()
+            if len(pngs) > 1:
+                from sparseworld.bev import write_gif
+                gifs.append(write_gif(pngs, out / f"{scene.scene_id}.gif"))
+            pngs_all += pngs
+    keys = list(timings[0]) if timings else []
+    latency = {k: float(np.median([t[k] for t in timings])) for k in keys}
+    return {"frames": len(timings), "scenes": len(scenes), "choices": dict(choices),
+            "collisions_avoided": int(avoided), "all_collide": int(all_collide),
+            "median_ms": latency, "results": out / "results.jsonl", "gifs": gifs, "pngs": pngs_all}
+
+
+def print_summary(summary: dict) -> None:
+    from sparseworld.tables import format_table
+
+    rows = [[k, f"{v:.2f}"] for k, v in summary["median_ms"].items()]
+    print(format_table(["stage", "median ms"], rows))
+    print(f"{summary['frames']} frames of {summary['scenes']} scenes; ATS chose "
+          + ", ".join(f"{k} {v}" for k, v in sorted(summary["choices"].items()))
+          + f"; collisions avoided (refined plan collided, selected did not): {summary['collisions_avoided']}; "
+            f"frames where every candidate collided: {summary['all_collide']}")
+    print(f"results: {summary['results']}")
+    for g in summary["gifs"]:
+        print(f"animation: {g}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sparseworld.runtime.noise import NoiseConfig
+    from sparseworld.runtime.runtime import Runtime
+
+    runtime = Runtime.from_artifacts(args.artifacts, threads=args.threads, precision=args.precision)
+    noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
+    print_summary(stream(runtime, args.scenes, args.out, args.every, noise))
+    return 0

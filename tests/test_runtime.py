@@ -1,0 +1,215 @@
+"""The embedded runtime: instance caches, trajectory selection, torch-free operation, parity with eager."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import NUSCENES, NUSCENES_0061
+from sparseworld.runtime import FrameError, load_scene
+from sparseworld.runtime.config import get_config
+from sparseworld.runtime.frames import build_frame, keyframe_steps
+from sparseworld.runtime.geometry import to_local
+from sparseworld.runtime.imq import InstanceMemoryQueue
+from sparseworld.runtime.noise import NoiseConfig
+from sparseworld.runtime.safety import THETA, ego_boxes, sav_vectors, signed_distance, _object
+from sparseworld.runtime.selection import select_trajectory
+
+CFG = get_config("tiny")
+A, M, N, D = CFG.num_agents, CFG.num_map, CFG.num_instances, CFG.embed_dims
+
+
+def _push(q, i, pose, time, track_ids):
+    feat = np.full((N, D), float(i), np.float32)
+    anchors = np.zeros((A, 11))
+    anchors[:, 7] = 1.0
+    mask = np.zeros(N, bool)
+    mask[: len(track_ids)] = True
+    mask[-1] = True
+    tid = np.full(A, -1)
+    tid[: len(track_ids)] = track_ids
+    q.push(feat, anchors, np.zeros((M, CFG.map_points, 2)), mask, tid, np.asarray(pose, float), time)
+
+
+@pytest.mark.parametrize("frames", [1, CFG.cache_frames, CFG.cache_frames + 3])
+def test_ring_buffer_order_and_masks(frames):
+    q = InstanceMemoryQueue(CFG)
+    for i in range(frames):
+        _push(q, i, [i, 0, 0], 0.5 * i, [7, 8])
+    now = 0.5 * frames
+    tid = np.full(A, -1)
+    tid[:2] = [7, 8]
+    feeds = q.feeds(np.array([frames, 0, 0.0]), now, tid, np.zeros((M, CFG.map_points, 2)), np.zeros(M, bool))
+    m = CFG.cache_frames
+    stored = min(frames, m)
+    newest = list(range(frames - stored, frames))
+    # oldest first; empty entries in front, masked and zero
+    for j in range(m - stored):
+        assert not feeds["past_mask"][0, j].any() and not feeds["past_feature"][0, j].any()
+    for j, i in enumerate(newest, start=m - stored):
+        assert (feeds["past_feature"][0, j, :2] == i).all()
+        assert feeds["past_mask"][0, j, :2].all() and not feeds["past_mask"][0, j, 2:A].any()
+        assert feeds["past_mask"][0, j, -1]  # the ego token
+        assert feeds["past_time"][0, j] == pytest.approx(now - 0.5 * i)
+        np.testing.assert_allclose(feeds["past_pose"][0, j], [i - frames, 0, 0])
+
+
+def test_cached_box_is_carried_into_the_current_ego_frame():
+    q = InstanceMemoryQueue(CFG)
+    anchors = np.zeros((A, 11))
+    anchors[0] = [10, 2, 0, 1, 0.5, 0.4, 0, 1, 3, 0, 0]  # 10 m ahead, 2 m left, heading +x at 3 m/s
+    feat = np.zeros((N, D), np.float32)
+    mask = np.zeros(N, bool)
+    mask[[0, -1]] = True
+    tid = np.full(A, -1)
+    tid[0] = 5
+    q.push(feat, anchors, np.zeros((M, CFG.map_points, 2)), mask, tid, np.array([100.0, 50.0, 0.0]), 0.0)
+    # the ego moved 4 m along +x and turned 90 degrees left
+    feeds = q.feeds(np.array([104.0, 50.0, np.pi / 2]), 0.5, tid, np.zeros((M, CFG.map_points, 2)), np.zeros(M, bool))
+    got = feeds["past_agent_anchor"][0, -1, 0]
+    # by hand: world (110, 52) seen from (104, 50) facing +y: x = 52 - 50 = 2, y = -(110 - 104) = -6
+    np.testing.assert_allclose(got[:2], [2.0, -6.0], atol=1e-5)
+    np.testing.assert_allclose(got[6:8], [-1.0, 0.0], atol=1e-6)  # heading now -90 deg
+    np.testing.assert_allclose(got[8:10], [0.0, -3.0], atol=1e-5)
+
+
+def test_slots_are_re_associated_by_track_id():
+    q = InstanceMemoryQueue(CFG)
+    _push(q, 1, [0, 0, 0], 0.0, [11, 22, 33])
+    q.feature[0, :3, 0] = [11, 22, 33]  # tag each cached slot with its track
+    tid = np.full(A, -1)
+    tid[:4] = [33, 99, 11, -1]  # reordered, one new track, one false positive
+    feeds = q.feeds(np.zeros(3), 0.5, tid, np.zeros((M, CFG.map_points, 2)), np.zeros(M, bool))
+    assert feeds["past_feature"][0, -1, [0, 2], 0].tolist() == [33, 11]
+    assert feeds["past_mask"][0, -1, :4].tolist() == [True, False, True, False]
+
+
+def _straight(speed=4.0, steps=6):
+    return np.stack([np.arange(1, steps + 1) * speed * 0.5, np.zeros(steps)], 1)
+
+
+def _parked(x, y=0.0, steps=6):
+    boxes = np.tile([x, y, 0.0, 4.5, 1.9], (steps, 1, 1))
+    return boxes, np.ones((steps, 1), bool)
+
+
+def test_ats_avoids_a_parked_car_in_the_base_path():
+    base = _straight(4.0)  # reaches x = 12 m
+    left = base + [0.0, 4.0]
+    forecasts = [_parked(8.0), _parked(8.0)]
+    sel = select_trajectory({"base": base, "future": base, "refined": left}, forecasts, (4.08, 1.85), 0.0)
+    assert sel.candidates["base"].collides and not sel.candidates["refined"].collides
+    first_hit = int(np.flatnonzero(sel.candidates["base"].collision_steps)[0])
+    assert first_hit == 1  # at x = 4 m the ego front (6.04 m) passes the car's back (5.75 m); not at 2 m
+    assert sel.selected == "refined" and not sel.all_collide
+
+
+def test_ats_all_clear_picks_refined():
+    forecasts = [_parked(0.0, 40.0), _parked(0.0, 40.0)]
+    traj = _straight()
+    sel = select_trajectory({"base": traj, "future": traj * 0.9, "refined": traj * 1.1}, forecasts, (4.08, 1.85), 0.0)
+    assert sel.selected == "refined" and all(c.scl == 0.0 for c in sel.candidates.values())
+    np.testing.assert_array_equal(sel.adjusted, sel.candidates["refined"].trajectory)
+
+
+def test_adjustment_moves_the_ego_at_least_theta_from_the_box():
+    traj = _straight(4.0) + [0.0, 1.2]  # passes a car 2.2 m to the side of its centre line: too close
+    boxes, mask = _parked(6.0, -1.0)
+    v = sav_vectors(traj, (4.08, 1.85), 0.0, boxes, mask)
+    assert np.linalg.norm(v, axis=1).max() > 0
+    adjusted = ego_boxes(traj, (4.08, 1.85), 0.0)
+    adjusted[:, :2] += v  # the adjustment translates the ego box
+    for t in np.flatnonzero(np.linalg.norm(v, axis=1) > 0):
+        d, _ = signed_distance(_object(adjusted[t]), _object(boxes[t, 0]))
+        assert d >= THETA - 1e-6
+
+
+def test_overlap_is_pushed_out_along_the_minimum_translation():
+    ego = np.array([[6.0, 0.0]])
+    boxes = np.array([[[8.0, 0.5, 0.0, 4.0, 2.0]]])
+    v = sav_vectors(ego, (4.0, 2.0), 0.0, boxes, np.ones((1, 1), bool))
+    # overlap 2 m in x, 1.5 m in y: leave along -y by 1.5 + theta
+    np.testing.assert_allclose(v[0], [0.0, -(1.5 + THETA)], atol=1e-6)
+
+
+_BLOCK_TORCH = """
+import importlib.abc, sys
+class BlockTorch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ImportError("torch is made unimportable for this test")
+sys.meta_path.insert(0, BlockTorch())
+"""
+
+
+def test_runtime_runs_where_torch_cannot_be_imported(tiny_artifacts):
+    folder = tiny_artifacts[0]
+    code = _BLOCK_TORCH + f"""
+import numpy as np
+from sparseworld.runtime import load_scene
+from sparseworld.runtime.frames import build_frame, keyframe_steps
+from sparseworld.runtime.runtime import Runtime
+rt = Runtime.from_artifacts({str(folder)!r}, threads=1)
+scene = load_scene({str(NUSCENES_0061)!r})
+for s in keyframe_steps(scene)[:3]:
+    r = rt.step(build_frame(scene, int(s), rt.cfg.frame_config(ground_truth=False)))
+    assert np.isfinite(r.plan).all() and np.isfinite(r.forecast_agents.anchors).all()
+assert "torch" not in sys.modules
+print("ok", r.selection.selected)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("ok")
+
+
+def test_first_frame_gap_reset_and_time_going_backwards(tiny_artifacts):
+    from sparseworld.runtime.runtime import Runtime
+
+    rt = Runtime.from_artifacts(tiny_artifacts[0])
+    scene = load_scene(NUSCENES_0061)
+    steps = keyframe_steps(scene)
+    fcfg = CFG.frame_config(ground_truth=False)
+    first = rt.step(build_frame(scene, int(steps[0]), fcfg))
+    assert first.reset is None and np.isfinite(first.plan).all()
+    assert not rt.pipeline.history.past_mask.any()  # the first frame ran on an empty cache
+    rt.step(build_frame(scene, int(steps[1]), fcfg))
+    gap = rt.step(build_frame(scene, int(steps[6]), fcfg))
+    assert gap.reset and "gap of 2.50 s" in gap.reset
+    assert not rt.pipeline.history.past_mask.any()
+    with pytest.raises(FrameError, match="timestamp: .* does not follow the previous frame"):
+        rt.step(build_frame(scene, int(steps[2]), fcfg))
+
+
+def test_runtime_matches_the_eager_pipeline(tiny_artifacts):
+    from sparseworld.models.runner import TorchRunner
+    from sparseworld.runtime.runtime import Runtime
+
+    folder, stages, _ = tiny_artifacts
+    ort_rt, eager = Runtime.from_artifacts(folder), Runtime(CFG, TorchRunner(stages))
+    fcfg = CFG.frame_config(ground_truth=False)
+    same, frames = 0, 0
+    for path in sorted(NUSCENES.glob("*.pkl"))[:3]:
+        scene = load_scene(path)
+        ort_rt.reset()
+        eager.reset()
+        for s in keyframe_steps(scene)[:8]:
+            frame = build_frame(scene, int(s), fcfg, NoiseConfig.camera_like())
+            a, b = ort_rt.step(frame), eager.step(frame)
+            mask = frame.agents.mask
+            np.testing.assert_allclose(a.forecast_agents.anchors[:, mask, :2], b.forecast_agents.anchors[:, mask, :2],
+                                       atol=1e-3)
+            np.testing.assert_allclose(a.plan, b.plan, atol=1e-3)
+            same += a.selection.selected == b.selection.selected
+            frames += 1
+    assert same / frames >= 0.999
+
+
+def test_host_geometry_of_the_rollout_is_float64():
+    scene = load_scene(NUSCENES_0061)
+    frame = build_frame(scene, 50, CFG.frame_config(ground_truth=False))
+    assert frame.ego.pose.dtype == np.float64
+    q = InstanceMemoryQueue(CFG)
+    assert q.agent_anchor.dtype == np.float64 and q.pose.dtype == np.float64
+    np.testing.assert_allclose(to_local(scene.position[scene.sdc_index, 50, :2], frame.ego.pose), [0, 0], atol=1e-9)
