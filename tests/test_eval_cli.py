@@ -69,16 +69,16 @@ def test_camera_noise_degrades_the_inputs_but_not_the_truth(two_scenes, tmp_path
     assert 0.3 < now["mAP"] < 0.95 and now["mATE"] > 0.05  # noisy detections against exact truth
 
 
-@pytest.mark.parametrize("argv, needs", [
-    (["--predictor", "eager"], "--checkpoint"),
-    (["--predictor", "copy-paste", "runtime"], "--artifacts"),
-    (["--predictor", "eager", "--checkpoint", "model.safetensors"], "does not provide yet"),
-    (["--predictor", "runtime", "--artifacts", "artifacts"], "does not provide yet"),
+@pytest.mark.parametrize("argv, code, needs", [
+    (["--predictor", "eager"], 2, "--predictor eager needs the trained PyTorch models"),
+    (["--predictor", "copy-paste", "runtime"], 2, "--predictor runtime needs the exported ONNX artifacts"),
+    (["--predictor", "eager", "--checkpoint", "model.safetensors"], 1, "model.safetensors: file: checkpoint not found"),
+    (["--predictor", "runtime", "--artifacts", "nowhere"], 1, "nowhere/manifest.json: file: missing"),
 ])
-def test_model_predictors_say_what_they_need(argv, needs, two_scenes, tmp_path, capsys):
-    assert main(["eval", *argv, "--scenes", str(two_scenes), "--out", str(tmp_path / "o")]) == 2
+def test_model_predictors_say_what_they_need(argv, code, needs, two_scenes, tmp_path, capsys):
+    assert main(["eval", *argv, "--scenes", str(two_scenes), "--out", str(tmp_path / "o")]) == code
     err = capsys.readouterr().err
-    assert err.startswith("sparseworld eval: --predictor ") and needs in err
+    assert err.startswith("sparseworld eval: ") and needs in err
     assert not (tmp_path / "o").exists()
 
 
