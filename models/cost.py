@@ -99,3 +99,20 @@ def stage_flops(cfg: ModelConfig) -> dict[str, int]:
 def stage_parameters(cfg: ModelConfig) -> dict[str, int]:
     """Trainable parameters of each stage."""
     return {name: sum(p.numel() for p in cls(cfg).parameters()) for name, cls in STAGE_CLASSES.items()}
+
+
+def cost_table() -> str:
+    """Parameters and GFLOPs per stage for every preset config (``python -m sparseworld.models.cost``)."""
+    from sparseworld.runtime.config import CONFIGS
+    from sparseworld.tables import format_table
+
+    rows = []
+    for name, cfg in CONFIGS.items():
+        flops, params = stage_flops(cfg), stage_parameters(cfg)
+        for stage in flops:
+            rows.append([name, stage, f"{params[stage] / 1e6:.3f}", f"{flops[stage] / 1e9:.3f}"])
+    return format_table(["config", "stage", "params (M)", "GFLOPs / call"], rows)
+
+
+if __name__ == "__main__":
+    print(cost_table())

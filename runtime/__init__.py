@@ -1,9 +1,15 @@
 """sparseworld.runtime: the embedded, torch-free side (numpy + onnxruntime + python-fcl).
 
 Scene loading, the ego-frame sparse scene representation and geometry live here so that
-training, evaluation and the runtime share one implementation.
+training, evaluation and the runtime share one implementation. The entry point of a
+driving stack is ``Runtime.from_artifacts(path).step(frame)``.
 """
-from .errors import FrameError, SceneError, SparseWorldError
+from .errors import ArtifactError, FrameError, SceneError, SparseWorldError
+from .frames import Frame, FrameConfig, build_frame, keyframe_steps
+from .noise import NoiseConfig
+from .runtime import Runtime, StepResult
 from .scenes import Scene, iter_scenes, load_scene, scene_files
 
-__all__ = ["FrameError", "Scene", "SceneError", "SparseWorldError", "iter_scenes", "load_scene", "scene_files"]
+__all__ = ["ArtifactError", "Frame", "FrameConfig", "FrameError", "NoiseConfig", "Runtime", "Scene", "SceneError",
+           "SparseWorldError", "StepResult", "build_frame", "iter_scenes", "keyframe_steps", "load_scene",
+           "scene_files"]
