@@ -10,7 +10,7 @@ import json
 import os
 import platform
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib.metadata import version
 from pathlib import Path
 from typing import Callable
@@ -18,9 +18,11 @@ from typing import Callable
 import onnx
 
 from sparseworld.models.runner import TorchRunner
-from sparseworld.models.stages import Stage
+from sparseworld.models.stages import STAGE_CLASSES, Stage
 from sparseworld.runtime.config import ModelConfig
-from sparseworld.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, check_manifest, interface, sha256_file
+from sparseworld.runtime.fastpath import TopKRunner
+from sparseworld.runtime.manifest import (FAST_STAGES, FORMAT, FORMAT_VERSION, MANIFEST, check_manifest, interface,
+                                          sha256_file)
 from sparseworld.runtime.sessions import OrtRunner
 from sparseworld.tables import format_table
 
@@ -57,8 +59,13 @@ def _stage_entry(folder: Path, file: str, stage: str, cfg: ModelConfig) -> dict:
 
 def export_artifacts(cfg: ModelConfig, stages: dict[str, Stage], out: Path, scenes: list[Path], weights: dict,
                      opset: int = DEFAULT_OPSET, precision: str = "fp32", val_scenes: int = 2, val_frames: int = 6,
+                     fast_topk: int | None = None,
                      log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> ExportResult:
-    """Export, check and validate every stage into ``out``; see the module docstring."""
+    """Export, check and validate every stage into ``out``; see the module docstring.
+
+    ``fast_topk=K`` also exports the dreamer and FMP for K agent slots (same weights) for
+    the runtime's fast path (``runtime/fastpath.py``), validated at task level.
+    """
     out.mkdir(parents=True, exist_ok=True)
     for stale in (out / MANIFEST, out / FAILED):
         stale.unlink(missing_ok=True)
@@ -71,17 +78,27 @@ def export_artifacts(cfg: ModelConfig, stages: dict[str, Stage], out: Path, scen
         entries[stage] = _stage_entry(out, file, stage, cfg)
     data = {"format": FORMAT, "format_version": FORMAT_VERSION, "versions": _versions(), "exporter": EXPORTER,
             "opset": opset, "config": cfg.to_dict(), "weights": weights, "stages": {"fp32": entries}}
+    if fast_topk:
+        data["fast_path"] = {"topk_agents": fast_topk, "stages": {"fp32": _export_fast(cfg, stages, out, fast_topk,
+                                                                                       opset, log)}}
     if precision == "int8":
         from .quantize import quantize_stages
         data["stages"]["int8"] = {stage: _stage_entry(out, file, stage, cfg)
                                   for stage, file in quantize_stages(out, entries, log).items()}
+        if fast_topk:
+            fast_cfg = replace(cfg, num_agents=fast_topk)
+            fast = data["fast_path"]["stages"]
+            fast["int8"] = {stage: _stage_entry(out, file, stage, fast_cfg)
+                            for stage, file in quantize_stages(out, fast["fp32"], log).items()}
     manifest = check_manifest(out, data)
     log(f"[validate] {val_scenes} scene(s) x {val_frames} frames from {', '.join(map(str, scenes))}")
     sequences = validation_sequences(cfg, scenes, val_scenes, val_frames)
     reference = TorchRunner(stages)
-    reports = {"fp32": run_ladder(cfg, reference, OrtRunner(manifest, "fp32"), sequences, "fp32")}
-    if precision == "int8":
-        reports["int8"] = run_ladder(cfg, reference, OrtRunner(manifest, "int8"), sequences, "int8")
+    precisions = ["fp32"] + (["int8"] if precision == "int8" else [])
+    reports = {p: run_ladder(cfg, reference, OrtRunner(manifest, p), sequences, p) for p in precisions}
+    for p in precisions if fast_topk else []:
+        fast_runner = TopKRunner(OrtRunner(manifest, p, fast=True), cfg, fast_topk)
+        reports[f"fast-{p}"] = run_ladder(cfg, reference, fast_runner, sequences, f"fast-{p}")
     data["validation"] = {p: r.to_dict() for p, r in reports.items()}
     passed = all(r.passed for r in reports.values())
     target = out / (MANIFEST if passed else FAILED)
@@ -91,9 +108,25 @@ def export_artifacts(cfg: ModelConfig, stages: dict[str, Stage], out: Path, scen
     return ExportResult(passed, out, reports, _closing_table(data, reports))
 
 
+def _export_fast(cfg: ModelConfig, stages: dict[str, Stage], out: Path, k: int, opset: int, log) -> dict:
+    """The dreamer and FMP rebuilt for k agent slots with the same weights, exported."""
+    fast_cfg = replace(cfg, num_agents=k)
+    entries = {}
+    for stage in FAST_STAGES:
+        module = STAGE_CLASSES[stage](fast_cfg)
+        module.load_state_dict(stages[stage].state_dict())
+        file = f"{stage}.top{k}.onnx"
+        log(f"[{stage}] fast path: export for the top {k} agent slots -> {out / file}")
+        export_stage(module.eval(), fast_cfg, out / file, opset)
+        entries[stage] = _stage_entry(out, file, stage, fast_cfg)
+    return entries
+
+
 def _closing_table(data: dict, reports: dict[str, LadderReport]) -> str:
     rows = []
-    for precision, table in data["stages"].items():
+    tables = [(p, t) for p, t in data["stages"].items()]
+    tables += [(f"fast-{p}", t) for p, t in data.get("fast_path", {}).get("stages", {}).items()]
+    for precision, table in tables:
         rep = reports[precision]
         for stage, e in table.items():
             s = rep.stage_summary(stage)

@@ -34,11 +34,11 @@ def head_matmuls(model: onnx.ModelProto) -> list[str]:
 
 
 def quantize_stages(folder: Path, fp32_entries: dict, log: Callable[[str], None]) -> dict[str, str]:
-    """Write ``<stage>.int8.onnx`` for the heavy stages; returns stage -> file name."""
+    """Write an ``.int8.onnx`` twin of each heavy stage among ``fp32_entries``; returns stage -> file name."""
     out = {}
-    for stage in HEAVY_STAGES:
+    for stage in (s for s in HEAVY_STAGES if s in fp32_entries):
         src = folder / fp32_entries[stage]["file"]
-        dst = folder / f"{stage}.int8.onnx"
+        dst = src.with_name(src.name.replace(".onnx", ".int8.onnx"))
         keep = head_matmuls(onnx.load(str(src)))
         with quiet_logs(""):
             quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul"], per_channel=True,

@@ -159,7 +159,8 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
     frames = [f for seq in sequences for f in seq]
     report.frames = len(frames)
     # rung 1
-    report.parity = stage_parity(recorder.calls, candidate, gate=precision == "fp32")
+    exact = precision == "fp32"  # reduced precision and the fast path are gated at task level
+    report.parity = stage_parity(recorder.calls, candidate, gate=exact)
     report.failures += [f"{p.stage}.{p.output}: max abs {p.max_abs:.2e}, cosine {p.cosine:.7f}"
                         for p in report.parity if not p.passed]
     # rung 2
@@ -181,13 +182,13 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
                                           == _selected_plan_mode(got.refined_plan, cmd))
     report.drift_agents, report.drift_map = drift_a.tolist(), drift_m.tolist()
     report.agreement = {k: float(np.mean(v)) if v else 1.0 for k, v in agree.items()}
-    max_drift = FP32_MAX_DRIFT if precision == "fp32" else INT8_MAX_DRIFT
+    max_drift = FP32_MAX_DRIFT if exact else INT8_MAX_DRIFT
     for what, d in (("agent", drift_a[-1]), ("map", drift_m[-1])):
         if d > max_drift:
             report.failures.append(f"rollout: {what} drift {d:.2e} m at step {cfg.future_steps} > {max_drift} m")
-    # rung 3 (int8 is gated on the plan decisions only; motion modes are reported)
-    min_agree = 1.0 if precision == "fp32" else INT8_MIN_AGREEMENT
+    # rung 3 (task-level gates cover the plan decisions only; motion modes are reported)
+    min_agree = 1.0 if exact else INT8_MIN_AGREEMENT
     for key, frac in report.agreement.items():
-        if frac < min_agree and (precision == "fp32" or "plan" in key):
+        if frac < min_agree and (exact or "plan" in key):
             report.failures.append(f"decisions: {key} agrees on {frac:.1%} < {min_agree:.0%}")
     return report

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .config import ModelConfig
 from .contracts import CONTRACTS
+
+FAST_STAGES = ("dreamer_step", "future_planner")  # the stages the fast path runs on top-K agent slots
 from .errors import ArtifactError, SparseWorldError
 
 MANIFEST = "manifest.json"
@@ -44,12 +46,22 @@ class Manifest:
     data: dict
     config: ModelConfig
 
-    def stage_file(self, stage: str, precision: str = "fp32") -> Path:
-        return self.folder / self.data["stages"][precision][stage]["file"]
+    def stage_file(self, stage: str, precision: str = "fp32", fast: bool = False) -> Path:
+        table = self.data["fast_path"]["stages"] if fast else self.data["stages"]
+        return self.folder / table[precision][stage]["file"]
 
     @property
     def precisions(self) -> tuple[str, ...]:
         return tuple(self.data["stages"])
+
+    @property
+    def fast_config(self) -> ModelConfig | None:
+        """The config of the fast path's K-slot graphs, if the export has them."""
+        fast = self.data.get("fast_path")
+        return replace(self.config, num_agents=fast["topk_agents"]) if fast else None
+
+    def fast_precisions(self) -> tuple[str, ...]:
+        return tuple(self.data.get("fast_path", {}).get("stages", {}))
 
 
 def load_manifest(folder: str | Path, check_hashes: bool = True) -> Manifest:
@@ -85,24 +97,40 @@ def check_manifest(folder: Path, data: dict, check_hashes: bool = True) -> Manif
     for precision, table in stages.items():
         if precision not in PRECISIONS:
             raise ArtifactError(str(path), f"stages.{precision}", f"unknown precision (expected {PRECISIONS})")
-        _check_stages(folder, path, precision, table, cfg, check_hashes)
+        _check_stages(folder, path, f"stages.{precision}", table, cfg, check_hashes,
+                      tuple(CONTRACTS) if precision == "fp32" else ())
+    fast = data.get("fast_path")
+    if fast is not None:
+        fast_cfg = _fast_config(path, cfg, fast)
+        for precision, table in fast.get("stages", {}).items():
+            if precision not in PRECISIONS:
+                raise ArtifactError(str(path), f"fast_path.stages.{precision}", "unknown precision")
+            _check_stages(folder, path, f"fast_path.stages.{precision}", table, fast_cfg, check_hashes, FAST_STAGES)
     return Manifest(folder, data, cfg)
 
 
-def _check_stages(folder: Path, path: Path, precision: str, table: dict, cfg: ModelConfig, check_hashes: bool):
-    missing = [s for s in CONTRACTS if s not in table]
-    if precision == "fp32" and missing:  # reduced precision may cover the heavy stages only
-        raise ArtifactError(str(path), f"stages.{precision}", f"missing stage(s) {missing}")
+def _fast_config(path: Path, cfg: ModelConfig, fast: dict) -> ModelConfig:
+    k = fast.get("topk_agents")
+    if not isinstance(k, int) or not 0 < k <= cfg.num_agents:
+        raise ArtifactError(str(path), "fast_path.topk_agents", f"must be an int in [1, {cfg.num_agents}], got {k!r}")
+    return replace(cfg, num_agents=k)
+
+
+def _check_stages(folder: Path, path: Path, where: str, table: dict, cfg: ModelConfig, check_hashes: bool,
+                  required: tuple[str, ...]):
+    missing = [s for s in required if s not in table]
+    if missing:
+        raise ArtifactError(str(path), where, f"missing stage(s) {missing}")
     unknown = sorted(set(table) - set(CONTRACTS))
     if unknown:
-        raise ArtifactError(str(path), f"stages.{precision}", f"unknown stage(s) {unknown}")
+        raise ArtifactError(str(path), where, f"unknown stage(s) {unknown}")
     root = folder.resolve()
     for stage in table:
         entry = table[stage]
         name = entry.get("file", "")
         file = (folder / name).resolve()
         if Path(name).is_absolute() or root not in file.parents:
-            raise ArtifactError(str(path), f"stages.{precision}.{stage}.file",
+            raise ArtifactError(str(path), f"{where}.{stage}.file",
                                 f"{name!r} points outside the artifact folder")
         if not file.is_file():
             raise ArtifactError(str(file), "file", f"missing (listed for stage {stage})")
@@ -114,5 +142,5 @@ def _check_stages(folder: Path, path: Path, precision: str, table: dict, cfg: Mo
             want = [{k: t[k] for k in ("name", "shape", "dtype")} for t in expected[side]]
             if got != want:
                 diff = next(((g, w) for g, w in zip(got, want) if g != w), (got[len(want):] or None, want[len(got):] or None))
-                raise ArtifactError(str(path), f"stages.{precision}.{stage}.{side}",
+                raise ArtifactError(str(path), f"{where}.{stage}.{side}",
                                     f"differs from this package's contract: manifest {diff[0]}, expected {diff[1]}")

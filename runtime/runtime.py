@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ModelConfig
+from .fastpath import TopKRunner
 from .frames import AgentSet, Frame, MapSet, stack_sets
 from .geometry import to_parent
 from .manifest import Manifest, load_manifest
@@ -68,10 +69,17 @@ class Runtime:
 
     @classmethod
     def from_artifacts(cls, path: str | Path, threads: int | None = None, precision: str = "fp32",
-                       arena: bool = True) -> "Runtime":
-        """Load exported artifacts: the manifest and every file are checked before any session starts."""
+                       arena: bool = True, fast_path: bool = False) -> "Runtime":
+        """Load exported artifacts: the manifest and every file are checked before any session starts.
+
+        ``precision="int8"`` runs the quantized heavy stages; ``fast_path=True`` runs the dreamer
+        and FMP on the top-K agent slots (both only if the export made and validated them).
+        """
         manifest = load_manifest(path)
-        return cls(manifest.config, OrtRunner(manifest, precision, threads, arena), manifest)
+        runner: StageRunner = OrtRunner(manifest, precision, threads, arena, fast=fast_path)
+        if fast_path:
+            runner = TopKRunner(runner, manifest.config, manifest.fast_config.num_agents)
+        return cls(manifest.config, runner, manifest)
 
     def reset(self) -> None:
         """Forget the history (call at a scene cut)."""

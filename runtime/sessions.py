@@ -6,7 +6,7 @@ import onnxruntime as ort
 
 from .contracts import CONTRACTS
 from .errors import ArtifactError
-from .manifest import Manifest
+from .manifest import FAST_STAGES, Manifest
 
 _ORT_TYPES = {"float32": "tensor(float)", "int64": "tensor(int64)", "bool": "tensor(bool)"}
 
@@ -26,18 +26,25 @@ def session_options(threads: int | None = None, arena: bool = True) -> ort.Sessi
 class OrtRunner:
     """One onnxruntime session per stage; a stage without a graph of ``precision`` falls back to fp32."""
 
-    def __init__(self, manifest: Manifest, precision: str = "fp32", threads: int | None = None, arena: bool = True):
+    def __init__(self, manifest: Manifest, precision: str = "fp32", threads: int | None = None, arena: bool = True,
+                 fast: bool = False):
+        """``fast``: the dreamer and FMP graphs of the fast path (top-K agent slots; see fastpath.py)."""
+        where = manifest.folder / "manifest.json"
         if precision not in manifest.precisions:
-            raise ArtifactError(str(manifest.folder / "manifest.json"), "stages",
-                                f"no {precision} graphs (have {list(manifest.precisions)}); export with "
-                                f"--precision {precision}")
-        cfg = manifest.config
+            raise ArtifactError(str(where), "stages", f"no {precision} graphs (have {list(manifest.precisions)}); "
+                                f"export with --precision {precision}")
+        if fast and precision not in manifest.fast_precisions():
+            raise ArtifactError(str(where), "fast_path", f"no {precision} fast-path graphs; export with --fast-topk K"
+                                + (" --precision int8" if precision == "int8" else ""))
         opts = session_options(threads, arena)
         self.sessions: dict[str, ort.InferenceSession] = {}
         self.files: dict[str, str] = {}
         for stage, contract in CONTRACTS.items():
-            p = precision if stage in manifest.data["stages"][precision] else "fp32"
-            file = manifest.stage_file(stage, p)
+            use_fast = fast and stage in FAST_STAGES
+            cfg = manifest.fast_config if use_fast else manifest.config
+            table = manifest.data["fast_path"]["stages"] if use_fast else manifest.data["stages"]
+            p = precision if stage in table[precision] else "fp32"
+            file = manifest.stage_file(stage, p, use_fast)
             try:
                 sess = ort.InferenceSession(str(file), opts, providers=["CPUExecutionProvider"])
             except Exception as exc:  # onnxruntime raises its own exception types

@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "shipped scenes (per-stage parity, 4-step rollout drift, decisions) and write manifest.json "
                     "only if everything passed. Exit status 1 on any failure.",
         epilog="examples:\n  sparseworld export --out out/artifacts                       # the shipped small model\n"
-               "  sparseworld export --config paper --random-init --out out/paper --precision int8")
+               "  sparseworld export --config paper --random-init --out out/paper --precision int8 --fast-topk 300")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--checkpoint", type=Path, help="a checkpoint from `sparseworld train` (default: the shipped "
                                                      "checkpoint of --config)")
@@ -32,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--opset", type=int, default=None, help="ONNX opset, >= 17 (default 23)")
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
                    help="int8 adds dynamically quantized graphs of the heavy stages (default fp32)")
+    p.add_argument("--fast-topk", type=int, default=None, metavar="K",
+                   help="also export the fast path: dreamer and FMP on the top-K agent slots (e.g. 300 for the "
+                        "paper config), validated at task level")
     p.add_argument("--seed", type=int, default=0, help="seed of --random-init (default 0)")
     p.add_argument("--scenes", type=Path, nargs="+", default=None,
                    help="scene folders for validation (default: the shipped nuScenes-mini scenes)")
@@ -68,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     cfg, stages, weights = load_stages(args.checkpoint, args.random_init, args.config, args.seed)
     scenes = args.scenes or [shipped_scenes() / "nuscenes-mini"]
     result = export_artifacts(cfg, stages, args.out, scenes, weights, opset=args.opset or DEFAULT_OPSET,
-                              precision=args.precision, val_scenes=args.val_scenes, val_frames=args.val_frames)
+                              precision=args.precision, val_scenes=args.val_scenes, val_frames=args.val_frames,
+                              fast_topk=args.fast_topk)
     print(result.table)
     if not result.passed:
         print(f"sparseworld export: validation FAILED; no manifest written (see {args.out}/validation_failed.json)",

@@ -11,7 +11,7 @@ from conftest import NUSCENES, NUSCENES_0061
 from sparseworld.runtime import FrameError, load_scene
 from sparseworld.runtime.config import get_config
 from sparseworld.runtime.frames import build_frame, keyframe_steps
-from sparseworld.runtime.geometry import to_local
+from sparseworld.runtime.geometry import invert_pose, to_local, transform_anchors
 from sparseworld.runtime.imq import InstanceMemoryQueue
 from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.safety import THETA, ego_boxes, sav_vectors, signed_distance, _object
@@ -213,3 +213,53 @@ def test_host_geometry_of_the_rollout_is_float64():
     q = InstanceMemoryQueue(CFG)
     assert q.agent_anchor.dtype == np.float64 and q.pose.dtype == np.float64
     np.testing.assert_allclose(to_local(scene.position[scene.sdc_index, 50, :2], frame.ego.pose), [0, 0], atol=1e-9)
+
+
+def _fast_runner(stages, k):
+    """Full-size torch stages, with the dreamer and FMP rebuilt for k agent slots (same weights)."""
+    from dataclasses import replace
+
+    from sparseworld.models.runner import TorchRunner
+    from sparseworld.models.stages import STAGE_CLASSES
+    from sparseworld.runtime.manifest import FAST_STAGES
+
+    small = dict(stages)
+    for name in FAST_STAGES:
+        small[name] = STAGE_CLASSES[name](replace(CFG, num_agents=k)).eval()
+        small[name].load_state_dict(stages[name].state_dict())
+    return TorchRunner(small)
+
+
+def test_fast_path_equals_the_full_rollout_when_k_covers_the_occupied_slots(tiny_artifacts):
+    from sparseworld.models.runner import TorchRunner
+    from sparseworld.runtime.fastpath import TopKRunner
+    from sparseworld.runtime.rollout import Pipeline
+
+    stages = tiny_artifacts[1]
+    scene = load_scene(sorted(NUSCENES.glob("*.pkl"))[4])  # scene-0757: few agents
+    frames = [build_frame(scene, int(s), CFG.frame_config(ground_truth=False)) for s in keyframe_steps(scene)[:4]]
+    k = max(f.agents.count for f in frames) + 2
+    assert k < A
+    full, fast = Pipeline(CFG, TorchRunner(stages)), Pipeline(CFG, TopKRunner(_fast_runner(stages, k), CFG, k))
+    for frame in frames:
+        a, b = full.step(frame), fast.step(frame)
+        mask = frame.agents.mask
+        np.testing.assert_allclose(a.forecast_agent_anchor[:, mask], b.forecast_agent_anchor[:, mask], atol=1e-4)
+        np.testing.assert_allclose(a.refined_plan["plan"], b.refined_plan["plan"], atol=1e-4)
+
+
+def test_fast_path_carries_left_out_slots_by_gia(tiny_artifacts):
+    from sparseworld.models.inputs import example_inputs
+    from sparseworld.runtime.fastpath import TopKRunner
+
+    stages = tiny_artifacts[1]
+    feeds = {k: v.numpy() for k, v in example_inputs("dreamer_step", CFG, seed=4, fill=1.0).items()}
+    k = 8
+    out = TopKRunner(_fast_runner(stages, k), CFG, k).run("dreamer_step", feeds)
+    rank = np.argsort(-feeds["agent_score"][0], kind="stable")
+    left_out = np.sort(rank[k:])
+    anchor = feeds["agent_anchor"][0, left_out].astype(np.float64)
+    anchor[:, :2] += anchor[:, 8:10] * CFG.dt
+    expected = transform_anchors(anchor, invert_pose(feeds["ego_motion"][0].astype(np.float64)))
+    np.testing.assert_allclose(out["next_agent_anchor"][0, left_out], expected, atol=1e-5)
+    np.testing.assert_array_equal(out["next_agent_feature"][0, left_out], feeds["agent_feature"][0, left_out])
