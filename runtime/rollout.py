@@ -87,6 +87,7 @@ class RolloutResult:
     refined_motion: dict[str, np.ndarray]  # motion refiner outputs
     refined_plan: dict[str, np.ndarray]  # planning refiner outputs
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage (summed over steps)
+    rollout_wall: float = 0.0  # seconds of the f-step rollout, cache updates and host work included (IGT)
     reset: str | None = None  # why the cache was reset before this frame, if it was
 
 
@@ -149,6 +150,7 @@ class Pipeline:
         action, status = base["action"], ego_status(frame)[None]
         step_pose, step_time, step_features = pose, now, features
         future, poses = [], []
+        rollout_start = time.perf_counter()
         for _ in range(cfg.future_steps):
             motion = ego_motion(action[0], cfg)
             past = self.rollout.feeds(step_pose, step_time)
@@ -174,6 +176,7 @@ class Pipeline:
             action = fmp["action"]
             future.append({**dream, **fmp, "features": step_features})
             poses.append(relative_pose(pose, step_pose))
+        rollout_wall = time.perf_counter() - rollout_start
 
         # refiners: the predicted frames as context, carried into the current ego frame
         future_pose = np.stack(poses)  # [f, 3]
@@ -189,4 +192,4 @@ class Pipeline:
         refined_plan = self._run("planning_refiner", {**cur_state, **context}, timings)
         return RolloutResult(base=base, future=future, future_pose=future_pose, forecast_agent_anchor=fut_anchor,
                              forecast_map_points=fut_map, refined_motion=refined_motion, refined_plan=refined_plan,
-                             timings=timings, reset=reset)
+                             timings=timings, rollout_wall=rollout_wall, reset=reset)

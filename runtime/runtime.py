@@ -5,17 +5,28 @@ Sparse Dreamer + FMP rollout over the instance caches, refiners) followed by Ada
 Trajectory Selection (:mod:`.selection`). ``reset()`` forgets the history at a scene cut;
 a timestamp gap over ``rollout.MAX_FRAME_GAP`` resets by itself and says so in
 ``StepResult.reset``. A runtime holds per-scene state: use one per stream and call it from
-one thread at a time.
+one thread at a time; a second concurrent ``step``/``reset`` on the same runtime raises
+``ConcurrentUseError`` and changes nothing. Independent runtimes may run in parallel threads.
+
+Every frame is checked first (:mod:`.checks`): a fault raises ``FrameError`` and leaves
+the runtime unchanged; overflow and stale padding are handled as documented there and
+counted in ``StepResult.dropped`` / ``StepResult.handled``. Non-finite stage outputs or
+plans raise ``RuntimeFault`` (never returned); the cache is then reset and the next
+result's ``reset`` says so.
 """
 from __future__ import annotations
 
+import functools
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .checks import check_frame, check_outputs
 from .config import ModelConfig
+from .errors import ConcurrentUseError, FrameError, RuntimeFault
 from .fastpath import TopKRunner
 from .frames import AgentSet, Frame, MapSet, stack_sets
 from .geometry import to_parent
@@ -41,6 +52,9 @@ class StepResult:
     selection: Selection  # the three candidates with SCL and collision flags, the selected one
     timings_ms: dict[str, float] = field(default_factory=dict)  # per stage, ats, host, total
     reset: str | None = None
+    dropped: dict[str, int] = field(default_factory=dict)  # "agents", "map": slots cut for capacity (checks.py)
+    handled: dict[str, int] = field(default_factory=dict)  # other input handlings applied, with counts (checks.py)
+    input_slots: dict[str, np.ndarray] = field(default_factory=dict)  # cut set -> the input slot of each slot
 
     @property
     def plan(self) -> np.ndarray:
@@ -59,6 +73,21 @@ def future_trajectory(rollout: RolloutResult, cfg: ModelConfig) -> np.ndarray:
     return np.concatenate([head, to_parent(last_plan, rollout.future_pose[steps - 1])])
 
 
+def _exclusive(method):
+    """Refuse a call while another guarded call of the same runtime runs (non-blocking lock)."""
+
+    @functools.wraps(method)
+    def guarded(self, *args, **kwargs):
+        if not self._busy.acquire(blocking=False):
+            raise ConcurrentUseError(method.__name__)
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            self._busy.release()
+
+    return guarded
+
+
 class Runtime:
     """The frame loop plus trajectory selection over any stage runner (onnxruntime or PyTorch)."""
 
@@ -66,6 +95,8 @@ class Runtime:
         self.cfg = cfg
         self.manifest = manifest
         self.pipeline = Pipeline(cfg, runner)
+        self._busy = threading.Lock()
+        self._fault_reset: str | None = None  # why the cache was reset after a failed step (reported once)
 
     @classmethod
     def from_artifacts(cls, path: str | Path, threads: int | None = None, precision: str = "fp32",
@@ -81,26 +112,48 @@ class Runtime:
             runner = TopKRunner(runner, manifest.config, manifest.fast_config.num_agents)
         return cls(manifest.config, runner, manifest)
 
+    @_exclusive
     def reset(self) -> None:
         """Forget the history (call at a scene cut)."""
         self.pipeline.reset()
+        self._fault_reset = None
 
+    def _faulted(self, fault: RuntimeFault) -> RuntimeFault:
+        self.pipeline.reset()
+        self._fault_reset = f"previous step failed ({fault}): cache reset"
+        return fault
+
+    @_exclusive
     def step(self, frame: Frame) -> StepResult:
         cfg = self.cfg
         t0 = time.perf_counter()
-        r = self.pipeline.step(frame)
-        t_ats = time.perf_counter()
-        a = frame.agents
-        motions = {"base": r.base, "refined": r.refined_motion}
-        forecasts = [forecast_boxes(o["motion"][0], o["motion_score"][0], a.anchors, a.score, a.mask, cfg.plan_steps)
-                     for o in motions.values()]
-        candidates = {"base": plan_trajectory(r.base["action"][0], cfg), "future": future_trajectory(r, cfg),
-                      "refined": plan_trajectory(r.refined_plan["action"][0], cfg)}
-        selection = select_trajectory(candidates, forecasts, (float(frame.ego.size[0]), float(frame.ego.size[1])),
-                                      frame.ego.center_offset)
+        checked = check_frame(frame, cfg)  # FrameError: refused, nothing changed
+        frame = checked.frame
+        try:
+            r = self.pipeline.step(frame)
+            t_ats = time.perf_counter()
+            a = frame.agents
+            motions = {"base": r.base, "refined": r.refined_motion}
+            forecasts = [forecast_boxes(o["motion"][0], o["motion_score"][0], a.anchors, a.score, a.mask,
+                                        cfg.plan_steps) for o in motions.values()]
+            candidates = {"base": plan_trajectory(r.base["action"][0], cfg), "future": future_trajectory(r, cfg),
+                          "refined": plan_trajectory(r.refined_plan["action"][0], cfg)}
+            selection = select_trajectory(candidates, forecasts, (float(frame.ego.size[0]), float(frame.ego.size[1])),
+                                          frame.ego.center_offset)
+            t_sel = time.perf_counter()
+            check_outputs(r, selection)
+        except FrameError:
+            raise  # a timestamp that does not increase: refused before the cache changed
+        except RuntimeFault as exc:
+            raise self._faulted(exc)
+        except Exception as exc:  # a stage failing on checked inputs: typed, and the cache is not trusted
+            raise self._faulted(RuntimeFault("frame loop", type(exc).__name__, str(exc))) from exc
+        reset = "; ".join(x for x in (self._fault_reset, r.reset) if x) or None
+        self._fault_reset = None
         t_end = time.perf_counter()
         timings = {k: v * 1e3 for k, v in r.timings.items()}
-        timings["ats"] = (t_end - t_ats) * 1e3
+        timings["ats"] = (t_sel - t_ats) * 1e3
+        timings["rollout"] = r.rollout_wall * 1e3  # IGT: f x (dreamer + FMP) with cache updates
         timings["total"] = (t_end - t0) * 1e3
         timings["host"] = timings["total"] - timings["ats"] - sum(r.timings.values()) * 1e3
         f = cfg.future_steps
@@ -117,7 +170,8 @@ class Runtime:
         return StepResult(frame.scene_id, frame.timestamp, forecast_agents, forecast_map, r.future_pose,
                           MotionForecast(r.base["motion"][0], r.base["motion_score"][0]),
                           MotionForecast(r.refined_motion["motion"][0], r.refined_motion["motion_score"][0]),
-                          selection, timings, r.reset)
+                          selection, timings, reset, dropped=checked.dropped, handled=checked.handled,
+                          input_slots=checked.input_slots)
 
 
 def to_prediction(frame: Frame, result: StepResult, motion: str = "refined") -> Prediction:

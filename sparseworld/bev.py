@@ -13,7 +13,7 @@ _AGENT_COLOURS = {"VEHICLE": "navy", "PEDESTRIAN": "tab:green", "CYCLIST": "tab:
                   "TRAFFIC_CONE": "tab:orange", "TRAFFIC_BARRIER": "tab:brown", "OTHER": "tab:gray"}
 
 
-def _pyplot():
+def pyplot():
     try:
         import matplotlib
     except ImportError as exc:
@@ -33,7 +33,7 @@ def _box(ax, x, y, yaw, length, width, **style):
 
 def draw_frame(frame: Frame, path: str | Path, title: str | None = None) -> Path:
     """Draw a frame (ego frame, x forward up the page is right): map, agents, ego and its future."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 7))
     m = frame.map
     for pts, c in zip(m.points[m.mask], m.cls[m.mask]):
@@ -70,7 +70,7 @@ _CANDIDATE_COLOURS = {"base": "tab:gray", "future": "tab:cyan", "refined": "tab:
 def draw_step(frame: Frame, result, path: str | Path) -> Path:
     """Draw one runtime step: agents and map now, forecasts fading with time, refined motion
     (best mode bold), the three ego candidates with collisions marked, the selected plan."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 7))
     f = result.forecast_agents.mask.shape[0]
     for h in range(f):

@@ -135,8 +135,8 @@ def table(headers: Sequence[str], rows: Sequence[tuple[str, Sequence[Cell]]], co
 
 def plot_horizons(results: dict, path: Path) -> Path:
     """Score against horizon for every method (one panel per score)."""
-    from sparseworld.bev import _pyplot
-    plt = _pyplot()
+    from sparseworld.bev import pyplot
+    plt = pyplot()
     horizons = results["setup"]["horizons"]
     fig, axes = plt.subplots(1, len(_HORIZON_PLOTS), figsize=(4.2 * len(_HORIZON_PLOTS), 3.6))
     for ax, (part, key, title) in zip(axes, _HORIZON_PLOTS):

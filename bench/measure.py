@@ -1,0 +1,41 @@
+"""Statistics and memory readings shared by the benchmarks."""
+from __future__ import annotations
+
+import resource
+
+import numpy as np
+
+
+def stats(values_ms: list[float]) -> dict[str, float]:
+    """p50 / p90 / p99 / mean / std (ms) and the sample count."""
+    v = np.asarray(values_ms, dtype=np.float64)
+    if v.size == 0:
+        return {"n": 0}
+    return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p90": float(np.percentile(v, 90)),
+            "p99": float(np.percentile(v, 99)), "mean": float(v.mean()), "std": float(v.std())}
+
+
+def rss_mb() -> float:
+    """Resident memory of this process now (MB), from /proc/self/statm."""
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * resource.getpagesize() / 2**20
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far (MB): VmHWM of /proc/self/status.
+
+    (``getrusage``'s ru_maxrss is not used: a child started by a large parent can inherit the
+    parent's high-water mark across fork and exec.)
+    """
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    raise OSError("no VmHWM in /proc/self/status")
+
+
+def growth_exponent(x: list[float], y: list[float]) -> float:
+    """Slope of log y against log x (cost ~ x^slope), least squares."""
+    lx, ly = np.log(np.asarray(x, float)), np.log(np.asarray(y, float))
+    return float(np.polyfit(lx, ly, 1)[0])

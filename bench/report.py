@@ -1,0 +1,105 @@
+"""bench.md and the plots of a ``sparseworld bench`` run."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from sparseworld.tables import format_table
+
+_REPRESENTATION = {"dense-runtime": "dense occupancy 200x200x16"}
+
+
+def _fmt(x, digits=1):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def _md_table(headers, rows) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_report(report: dict, out: Path) -> Path:
+    """Write bench.md (and PNGs) from the figures of bench.json; returns the markdown path."""
+    res, m = report["results"], report["machine"]
+    lines = ["# sparseworld bench", "",
+             f"Machine: {m['cpu']}, {m['cores']} cores, flags {' '.join(m['flags'])}; Python {m['python']}; "
+             + ", ".join(f"{k} {v}" for k, v in m["libraries"].items() if v) + ".",
+             f"Settings: {report['settings']['frames']} timed frames after {report['settings']['warmup']} warm-up, "
+             f"{report['settings']['threads']} threads, config `{report['config']['name']}` "
+             f"({report['config']['num_agents']} agent + {report['config']['num_map']} map slots, "
+             f"{report['config']['future_steps']}-frame generation); each backend in its own process. "
+             "Latencies are medians (p50) in ms; IM is the peak resident memory of the process in MB.", "",
+             "## Efficiency (the paper's table layout)", ""]
+    rows = []
+    for b, r in res.items():
+        if "error" in r:
+            rows.append([b, _REPRESENTATION.get(b, "sparse instances"), "failed", "", r["error"][:80]])
+            continue
+        lat = r["latency_ms"]
+        rows.append([r["label"], _REPRESENTATION.get(b, "sparse instances"), _fmt(r["memory_mb"]["peak_rss"], 0),
+                     _fmt(lat["IPT"]["p50"]) if "IPT" in lat else "-", _fmt(lat["IGT"]["p50"])])
+    lines += [_md_table(["method", "representation", "IM (MB)", "IPT (ms)", "IGT (ms)"], rows), ""]
+    lines += ["## Every part, every backend", ""]
+    rows = []
+    for b, r in res.items():
+        if "error" in r:
+            continue
+        for part, s in r["latency_ms"].items():
+            rows.append([r["label"], part, _fmt(s["p50"]), _fmt(s["p90"]), _fmt(s["p99"]), _fmt(s["mean"]),
+                         _fmt(s["std"]), s["n"]])
+    lines += [_md_table(["backend", "part", "p50", "p90", "p99", "mean", "std", "n"], rows), ""]
+    lines += ["## Ratios inside this run (row / column, medians)", ""]
+    rows = [[k, _fmt(v["IGT"], 2), _fmt(v["IM"], 2)] for k, v in report["ratios"].items()]
+    lines += [_md_table(["pair", "IGT ratio", "IM ratio"], rows), ""]
+    peaks = report["matmul_peak_gflops"]
+    lines += ["## Roofline", "", "Matrix-multiply peaks measured in this run (GFLOP/s, 1024^3): "
+              + ", ".join(f"{k} {v:.0f}" for k, v in peaks.items()) + ".", ""]
+    rows = [[res[b]["label"], stage, _fmt(v["gflops"]), v["peak"], _fmt(v["percent_of_peak"])]
+            for b, row in report["roofline"].items() for stage, v in row.items()]
+    lines += [_md_table(["backend", "stage", "achieved GFLOP/s", "peak used", "% of peak"], rows), ""]
+    lines += ["Analytic FLOPs per call (GFLOP): " + ", ".join(f"{k} {v / 1e9:.2f}" for k, v in report["flops"].items())
+              + (f"; dense step {report['dense_flops_per_step'] / 1e9:.2f}" if "dense_flops_per_step" in report else "")
+              + ".", ""]
+    if report.get("sweeps"):
+        lines += ["## How cost grows", "", _sweep_plot(report["sweeps"], out), ""]
+        sw = report["sweeps"]
+        rows = [[name, ", ".join(str(x) for x in s["x"]), ", ".join(f"{v:.0f}" for v in s["igt_ms"]),
+                 _fmt(s.get("exponent"), 2) if "exponent" in s else f"speed-up {s['speedup']:.2f}"]
+                for name, s in sw.items()]
+        lines += [_md_table(["sweep", "points", "IGT (ms)", "growth exponent"], rows), ""]
+    lines += ["## Targets", ""]
+    rows = [[t["target"], f"{t['measured']:.3g} {t['unit']}", "pass" if t["passed"] else "FAIL"]
+            for t in report["targets"]]
+    lines += [_md_table(["target", "measured", ""], rows), ""]
+    lines += ["Where PyTorch is ahead: with bf16 AMX kernels torch.compile can beat onnxruntime's fp32 path, "
+              "which has no AMX bf16 kernels; the runtime buys no torch on the target, less memory, no compile "
+              "step and no compiler.", ""]
+    path = out / "bench.md"
+    path.write_text("\n".join(lines))
+    print(format_table(["target", "measured", ""], [[t["target"], f"{t['measured']:.3g} {t['unit']}",
+                                                     "pass" if t["passed"] else "FAIL"] for t in report["targets"]]))
+    return path
+
+
+def _sweep_plot(sweeps: dict, out: Path) -> str:
+    from sparseworld.bev import pyplot
+
+    plt = pyplot()
+    names = [n for n in ("agents", "horizon", "cache_frames", "threads") if n in sweeps]
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.2))
+    titles = {"agents": "agent + map slots", "horizon": "horizon f", "cache_frames": "cached frames m",
+              "threads": "threads"}
+    for ax, name in zip(axes, names):
+        s = sweeps[name]
+        ax.plot(s["x"], s["igt_ms"], "o-")
+        if name != "threads":
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+        ax.set_xlabel(titles[name])
+        ax.set_ylabel("IGT (ms)")
+        ax.set_title(f"{titles[name]}" + (f": slope {s['exponent']:.2f}" if "exponent" in s else ""), fontsize=9)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "sweeps.png", dpi=90)
+    plt.close(fig)
+    return "![sweeps](sweeps.png)"

@@ -1,0 +1,150 @@
+"""One backend, measured in its own process: ``python -m sparseworld.bench.worker --backend NAME ...``.
+
+Backends (all run the same frame loop and trajectory selection, ``runtime.runtime.Runtime``):
+
+- ``pytorch-eager``: the ``models/`` code, fp32;
+- ``pytorch-compile-bf16``: each stage ``torch.compile``d with frozen weights (inductor
+  freezing) under bf16 autocast, PyTorch's best CPU path (AMX bf16 here);
+- ``runtime-fp32`` / ``runtime-fp32-noarena``: onnxruntime, fp32, with / without the arena;
+- ``runtime-fast``: onnxruntime, the int8 graphs and the top-K fast path;
+- ``dense-runtime``: the dense occupancy reference (``bench/dense.py``, ``dense.onnx`` in the
+  artifacts folder given), f steps per frame by onnxruntime.
+
+Frames: keyframes of one shipped nuScenes-mini scene at the model's capacities, looped
+(reset at the loop). Writes one JSON file: per-frame timings (ms) of every stage, IPT (the
+baseline head), IGT (the f-step rollout with cache updates), refiners, ATS, total, and
+memory (RSS after loading, peak RSS).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from sparseworld.bench.measure import peak_rss_mb, rss_mb
+
+BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-noarena", "runtime-fast",
+            "dense-runtime")
+
+
+class CompiledRunner:
+    """torch.compile (frozen weights) under bf16 autocast; numpy in, numpy (fp32) out."""
+
+    def __init__(self, stages):
+        import torch
+        import torch._inductor.config as inductor
+
+        inductor.freezing = True
+        self.torch = torch
+        self.stages = {name: torch.compile(m) for name, m in stages.items()}
+
+    def run(self, stage, feeds):
+        import numpy as np
+
+        from sparseworld.runtime.contracts import CONTRACTS
+        torch = self.torch
+        contract = CONTRACTS[stage]
+        args = [torch.from_numpy(np.ascontiguousarray(feeds[n])) for n in contract.input_names]
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            out = self.stages[stage](*args)
+        return {n: (o.float() if o.is_floating_point() else o).numpy() for n, o in zip(contract.output_names, out)}
+
+
+def _stages(manifest):
+    """The PyTorch stages the artifacts were exported from (checkpoint or seeded init)."""
+    from sparseworld.models.checkpoint import load_checkpoint
+    from sparseworld.models.stages import build_stages
+
+    weights = manifest.data["weights"]
+    if "random_init" in weights:
+        return build_stages(manifest.config, int(weights["random_init"]))
+    return load_checkpoint(weights["checkpoint"])[1]
+
+
+def make_runtime(backend: str, artifacts: Path, threads: int):
+    from sparseworld.runtime.manifest import load_manifest
+    from sparseworld.runtime.runtime import Runtime
+
+    if backend.startswith("runtime"):
+        fast = backend == "runtime-fast"
+        return Runtime.from_artifacts(artifacts, threads=threads, precision="int8" if fast else "fp32",
+                                      arena=backend != "runtime-fp32-noarena", fast_path=fast)
+    import torch
+
+    torch.set_num_threads(threads)
+    manifest = load_manifest(artifacts)
+    stages = _stages(manifest)
+    if backend == "pytorch-eager":
+        from sparseworld.models.runner import TorchRunner
+        return Runtime(manifest.config, TorchRunner(stages))
+    return Runtime(manifest.config, CompiledRunner(stages))
+
+
+def frames_for(cfg, scene_path: Path, count: int):
+    from sparseworld.runtime.frames import build_frame, keyframe_steps
+    from sparseworld.runtime.noise import NoiseConfig
+    from sparseworld.runtime.scenes import load_scene
+
+    scene = load_scene(scene_path)
+    fcfg = cfg.frame_config(ground_truth=False)
+    steps = keyframe_steps(scene, fcfg)[:count]
+    return [build_frame(scene, int(s), fcfg, NoiseConfig.camera_like(0)) for s in steps]
+
+
+def measure_dense(folder: Path, frames: int, warmup: int, threads: int) -> dict:
+    from sparseworld.bench.dense import DenseRollout
+    from sparseworld.runtime.config import get_config
+
+    start_rss = rss_mb()
+    cfg = get_config("paper")
+    rollout = DenseRollout(folder / "dense.onnx", cfg, threads)
+    loaded = rss_mb()
+    times = [rollout.step() for _ in range(warmup + frames)][warmup:]
+    return {"backend": "dense-runtime", "threads": threads, "frames": frames, "warmup": warmup,
+            "rss_start_mb": start_rss, "rss_loaded_mb": loaded, "peak_rss_mb": peak_rss_mb(),
+            "timings_ms": [{"rollout": t} for t in times], "future_steps": cfg.future_steps}
+
+
+def measure(backend: str, artifacts: Path, scene: Path, frames: int, warmup: int, threads: int) -> dict:
+    if backend == "dense-runtime":
+        return measure_dense(artifacts, frames, warmup, threads)
+    start_rss = rss_mb()
+    t0 = time.perf_counter()
+    runtime = make_runtime(backend, artifacts, threads)
+    sequence = frames_for(runtime.cfg, scene, 16)
+    runtime.reset()
+    loaded = {"rss_mb": rss_mb(), "seconds": time.perf_counter() - t0}
+    timings, i, first_call = [], 0, None
+    for n in range(warmup + frames):
+        if i == len(sequence):
+            runtime.reset()
+            i = 0
+        t = time.perf_counter()
+        result = runtime.step(sequence[i])
+        if first_call is None:
+            first_call = (time.perf_counter() - t) * 1e3  # includes compilation for compiled backends
+        i += 1
+        if n >= warmup:
+            timings.append(result.timings_ms)
+    return {"backend": backend, "threads": threads, "frames": frames, "warmup": warmup,
+            "rss_start_mb": start_rss, "rss_loaded_mb": loaded["rss_mb"], "load_seconds": loaded["seconds"],
+            "first_frame_ms": first_call, "peak_rss_mb": peak_rss_mb(), "timings_ms": timings,
+            "future_steps": runtime.cfg.future_steps}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--backend", choices=BACKENDS, required=True)
+    p.add_argument("--artifacts", type=Path, required=True)
+    p.add_argument("--scene", type=Path, required=True)
+    p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", type=Path, required=True)
+    a = p.parse_args()
+    a.out.write_text(json.dumps(measure(a.backend, a.artifacts, a.scene, a.frames, a.warmup, a.threads)))
+
+
+if __name__ == "__main__":
+    main()

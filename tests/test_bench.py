@@ -1,0 +1,54 @@
+"""The benchmark harness runs end to end and reports what it claims (no timing assertions)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from sparseworld.bench.measure import growth_exponent, peak_rss_mb, rss_mb, stats  # noqa: E402
+from sparseworld.cli import main  # noqa: E402
+
+
+def test_statistics_and_growth_exponent():
+    s = stats([1.0, 2.0, 3.0, 4.0, 100.0])
+    assert s["p50"] == 3.0 and s["n"] == 5 and s["p99"] > s["p90"] > s["p50"]
+    assert growth_exponent([1, 2, 4, 8], [3, 12, 48, 192]) == pytest.approx(2.0)
+    assert 0 < rss_mb() <= peak_rss_mb()
+
+
+def test_dense_reference_flops_match_the_flop_counter():
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from sparseworld.bench.dense import DenseForecaster, dense_flops, dense_inputs
+    from sparseworld.runtime.config import get_config
+
+    cfg = get_config("tiny")
+    model = DenseForecaster(cfg).eval()
+    inputs = [torch.from_numpy(v) for v in dense_inputs(cfg).values()]
+    with torch.no_grad(), sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+        occ, tokens = model(*inputs)
+    assert counter.get_total_flops() == dense_flops(cfg)
+    assert occ.shape == inputs[0].shape and torch.isfinite(occ).all()
+
+
+def test_bench_writes_its_report(tiny_artifacts, tmp_path):
+    folder = tiny_artifacts[0]
+    out = tmp_path / "bench"
+    assert main(["bench", "--artifacts", str(folder), "--out", str(out), "--frames", "2", "--warmup", "1",
+                 "--no-sweeps", "--backends", "pytorch-eager", "runtime-fp32", "runtime-fp32-noarena"]) == 0
+    report = json.loads((out / "bench.json").read_text())
+    for backend in ("pytorch-eager", "runtime-fp32", "runtime-fp32-noarena"):
+        r = report["results"][backend]
+        assert "error" not in r, r
+        assert r["latency_ms"]["IGT"]["n"] == 2 and r["latency_ms"]["IGT"]["p50"] > 0
+        assert r["memory_mb"]["peak_rss"] >= r["memory_mb"]["after_load"] > 0
+    # torch is not loaded by the runtime's process: its memory is well below PyTorch's
+    assert report["results"]["runtime-fp32"]["memory_mb"]["after_load"] < \
+        report["results"]["pytorch-eager"]["memory_mb"]["after_load"]
+    assert "runtime-fp32 / pytorch-eager" in report["ratios"]
+    assert report["matmul_peak_gflops"]["ort_fp32"] > 0 and report["machine"]["cores"] >= 1
+    md = (out / "bench.md").read_text()
+    assert "| method | representation | IM (MB) | IPT (ms) | IGT (ms) |" in md and "## Targets" in md
