@@ -31,10 +31,8 @@ def _box(ax, x, y, yaw, length, width, **style):
     ax.plot([x, x + c * length / 2], [y, y + s * length / 2], **style)  # heading tick
 
 
-def draw_frame(frame: Frame, path: str | Path, title: str | None = None) -> Path:
-    """Draw a frame (ego frame, x forward up the page is right): map, agents, ego and its future."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 7))
+def _draw_scene(ax, frame: Frame) -> None:
+    """Map elements, agent boxes (fainter with lower score) and the ego box of a frame."""
     m = frame.map
     for pts, c in zip(m.points[m.mask], m.cls[m.mask]):
         ax.plot(pts[:, 0], pts[:, 1], color=_MAP_COLOURS[MAP_CLASSES[c]], lw=1.5)
@@ -45,24 +43,35 @@ def draw_frame(frame: Frame, path: str | Path, title: str | None = None) -> Path
              color=_AGENT_COLOURS[AGENT_CLASSES[c]], lw=1.0, alpha=float(np.clip(sc, 0.3, 1.0)))
     e = frame.ego
     _box(ax, e.center_offset, 0.0, 0.0, e.size[0], e.size[1], color="black", lw=2.0)
+
+
+def _finish(fig, ax, path: str | Path, limits, title: str, dpi: int) -> Path:
+    ax.set_aspect("equal")
+    ax.set_xlim(*limits[:2])
+    ax.set_ylim(*limits[2:])
+    ax.set_xlabel("x forward (m)")
+    ax.set_ylabel("y left (m)")
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
+    return path
+
+
+def draw_frame(frame: Frame, path: str | Path, title: str | None = None) -> Path:
+    """Draw a frame (ego frame, x forward up the page is right): map, agents, ego and its future."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 7))
+    _draw_scene(ax, frame)
     if frame.gt is not None and frame.gt.ego_future_mask.any():
         fut = frame.gt.ego_future[frame.gt.ego_future_mask]
         ax.plot(fut[:, 0], fut[:, 1], "k.--", lw=1.0, label="ego future (3 s)")
     for name, colour in _MAP_COLOURS.items():
         ax.plot([], [], color=colour, label=name)
-    ax.set_aspect("equal")
-    ax.set_xlim(-50, 50)
-    ax.set_ylim(-50, 50)
-    ax.set_xlabel("x forward (m)")
-    ax.set_ylabel("y left (m)")
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title(title or f"{frame.scene_id} t={frame.timestamp:.1f} s: {a.count} agents, {m.count} map elements")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
-
+    return _finish(fig, ax, path, (-50, 50, -50, 50), title or f"{frame.scene_id} t={frame.timestamp:.1f} s: "
+                   f"{frame.agents.count} agents, {frame.map.count} map elements", dpi=90)
 
 _CANDIDATE_COLOURS = {"base": "tab:gray", "future": "tab:cyan", "refined": "tab:olive"}
 
@@ -82,22 +91,13 @@ def draw_step(frame: Frame, result, path: str | Path) -> Path:
         for anc in fa.anchors[h][fa.mask[h]]:
             l, w = np.exp(anc[3:5])
             _box(ax, anc[0], anc[1], np.arctan2(anc[6], anc[7]), l, w, color="tab:purple", lw=0.6, alpha=alpha)
-    m = frame.map
-    for pts, c in zip(m.points[m.mask], m.cls[m.mask]):
-        ax.plot(pts[:, 0], pts[:, 1], color=_MAP_COLOURS[MAP_CLASSES[c]], lw=1.5)
-    a = frame.agents
-    motion = result.motion_refined
-    for i in np.flatnonzero(a.mask):
-        anc = a.anchors[i]
-        l, w = np.exp(anc[3:5])
-        _box(ax, anc[0], anc[1], np.arctan2(anc[6], anc[7]), l, w, color=_AGENT_COLOURS[AGENT_CLASSES[a.cls[i]]],
-             lw=1.0)
+    _draw_scene(ax, frame)
+    a, motion = frame.agents, result.motion_refined
+    for i in np.flatnonzero(a.mask & (a.score >= 0.3)):
         best = int(motion.scores[i].argmax())
         for k, traj in enumerate(motion.trajs[i]):
             ax.plot(traj[:, 0], traj[:, 1], color="tab:pink", lw=1.2 if k == best else 0.3,
-                    alpha=0.9 if k == best else 0.4)
-    e = frame.ego
-    _box(ax, e.center_offset, 0.0, 0.0, e.size[0], e.size[1], color="black", lw=2.0)
+                    alpha=0.9 if k == best else 0.3)
     sel = result.selection
     for name, cand in sel.candidates.items():
         traj = cand.trajectory
@@ -107,19 +107,8 @@ def draw_step(frame: Frame, result, path: str | Path) -> Path:
         ax.plot(hit[:, 0], hit[:, 1], "x", color="red", ms=9, mew=2)
     ax.plot(sel.adjusted[:, 0], sel.adjusted[:, 1], "o-", color="black", lw=2.0, ms=3,
             label=f"selected: {sel.selected} + adjustment")
-    ax.set_aspect("equal")
-    ax.set_xlim(-30, 50)
-    ax.set_ylim(-40, 40)
-    ax.set_xlabel("x forward (m)")
-    ax.set_ylabel("y left (m)")
-    ax.legend(loc="upper left", fontsize=7)
-    ax.set_title(f"{frame.scene_id} t={frame.timestamp:.1f} s: {a.count} agents, forecasts to "
-                 f"{f * 0.5:.1f} s (fading), motion of the refiner", fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, (-30, 50, -40, 40), f"{frame.scene_id} t={frame.timestamp:.1f} s: {a.count} agents, "
+                   f"forecasts to {f * 0.5:.1f} s (fading), motion of the refiner", dpi=80)
 
 
 def write_gif(pngs: list[Path], path: str | Path, ms_per_frame: int = 400) -> Path:

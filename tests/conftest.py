@@ -9,6 +9,16 @@ import pytest
 from sparseworld.paths import shipped_scenes
 from sparseworld.runtime.scenes import read_pickle
 
+# Source prepended to a subprocess's code to make `import torch` fail there.
+BLOCK_TORCH = """
+import importlib.abc, sys
+class BlockTorch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ImportError("torch is made unimportable for this test")
+sys.meta_path.insert(0, BlockTorch())
+"""
+
 SCENES = shipped_scenes()
 NUSCENES = SCENES / "nuscenes-mini"
 NGSIM_TRAIN = SCENES / "ngsim" / "train"

@@ -9,23 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from conftest import NUSCENES_0061
+from conftest import BLOCK_TORCH, NUSCENES_0061
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNTIME_DEPS = {"numpy", "onnxruntime", "fcl"}
 
-_BLOCK_TORCH = """
-import importlib.abc, sys
-class BlockTorch(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name == "torch" or name.startswith("torch."):
-            raise ImportError("torch is made unimportable for this test")
-sys.meta_path.insert(0, BlockTorch())
-"""
-
-
 def test_runtime_imports_and_works_without_torch():
-    code = _BLOCK_TORCH + f"""
+    code = BLOCK_TORCH + f"""
 try:
     import torch
 except ImportError:

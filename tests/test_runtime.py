@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import NUSCENES, NUSCENES_0061
+from conftest import BLOCK_TORCH, NUSCENES, NUSCENES_0061
 from sparseworld.runtime import FrameError, load_scene
 from sparseworld.runtime.config import get_config
 from sparseworld.runtime.frames import build_frame, keyframe_steps
@@ -134,19 +134,9 @@ def test_overlap_is_pushed_out_along_the_minimum_translation():
     np.testing.assert_allclose(v[0], [0.0, -(1.5 + THETA)], atol=1e-6)
 
 
-_BLOCK_TORCH = """
-import importlib.abc, sys
-class BlockTorch(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name == "torch" or name.startswith("torch."):
-            raise ImportError("torch is made unimportable for this test")
-sys.meta_path.insert(0, BlockTorch())
-"""
-
-
 def test_runtime_runs_where_torch_cannot_be_imported(tiny_artifacts):
     folder = tiny_artifacts[0]
-    code = _BLOCK_TORCH + f"""
+    code = BLOCK_TORCH + f"""
 import numpy as np
 from sparseworld.runtime import load_scene
 from sparseworld.runtime.frames import build_frame, keyframe_steps

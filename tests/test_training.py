@@ -1,0 +1,198 @@
+"""Training: losses on hand-made cases, k-means anchors, map matching, and tiny-config runs
+(the loss goes down, resume continues exactly, a seed is deterministic, DDP with 2 processes)."""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import NGSIM_TRAIN, NUSCENES_0061  # noqa: E402
+from sparseworld.models.checkpoint import load_checkpoint  # noqa: E402
+from sparseworld.models.planner import MotionHead, PlanHead  # noqa: E402
+from sparseworld.models.training import losses as L  # noqa: E402
+from sparseworld.models.training.anchors import kmeans  # noqa: E402
+from sparseworld.models.training.data import match_map  # noqa: E402
+from sparseworld.models.training.loop import Trainer, TrainConfig  # noqa: E402
+from sparseworld.runtime.geometry import to_local, to_parent, transform_anchors  # noqa: E402
+
+NGSIM_SCENE = NGSIM_TRAIN / "sd_ngsim-commonroad_USA_Lanker-1_2_T-1.pkl"
+
+
+# --------------------------------------------------------------------------------------
+# losses with known answers
+
+
+def test_winner_take_all_picks_the_closest_mode():
+    target = torch.stack([torch.arange(1.0, 4.0), torch.zeros(3)], -1)  # [T=3, 2]
+    trajs = torch.stack([target + torch.tensor([0.0, 2.0]), target + torch.tensor([0.5, 0.0])])[None]  # [1, K=2, 3, 2]
+    probs = torch.tensor([[0.25, 0.75]])
+    mask = torch.tensor([[True, True, False]])
+    reg, cls, best = L.winner_take_all(trajs, probs, target[None], mask)
+    assert best.tolist() == [1]
+    assert reg.item() == pytest.approx(0.5)  # L1 of the best mode per valid step
+    assert cls.item() == pytest.approx(-math.log(0.75))
+
+
+def test_plan_loss_uses_the_modes_of_the_ground_truth_command_only():
+    p = 2
+    plan = torch.zeros(1, 3, 2, p, 2)  # [B, C, Kp, P, 2]
+    plan[0, 1, 0] = 1.0  # command 1 (left), mode 0: off by 1 in x and y at every step
+    plan[0, 2, 1] = 5.0  # another command's mode that would be far better if it counted
+    score = torch.full((1, 3, 2), 0.5)
+    target = torch.full((1, p, 2), 5.0)
+    reg, cls = L.plan_loss(plan, score, torch.tensor([1]), target, torch.ones(1, p, dtype=torch.bool))
+    assert reg.item() == pytest.approx(8.0)  # |1 - 5| * 2 coordinates, mode 0 of command 1
+    assert cls.item() == pytest.approx(math.log(2))
+
+
+def test_focal_loss_known_values():
+    prob = torch.tensor([0.5, 0.9, 0.2])
+    target = torch.tensor([True, True, False])
+    mask = torch.tensor([True, False, True])
+    expected = 2 * np.mean([0.5 * 0.25 * math.log(2), 0.5 * 0.04 * -math.log(0.8)])
+    assert L.focal_loss(prob, target, mask).item() == pytest.approx(expected, rel=1e-5)
+    assert L.focal_loss(prob, target, torch.zeros(3, dtype=torch.bool)).item() == 0.0
+
+
+def test_forecast_losses_mask_and_direction():
+    pts = torch.rand(1, 3, 5, 2)
+    target = pts.flip(-2).clone()  # the same polylines in the other point order
+    target[0, 2] += 10.0  # slot 2 is wrong but not matched
+    found = torch.tensor([[True, True, False]])
+    reg, cls = L.map_forecast_loss(pts, torch.tensor([[1.0, 1.0, 0.0]]), target, found, torch.ones(1, 3, dtype=torch.bool))
+    assert reg.item() == pytest.approx(0.0, abs=1e-6)
+    assert cls.item() == pytest.approx(0.0, abs=1e-5)
+    anchor = torch.zeros(1, 2, 11)
+    tgt = anchor.clone()
+    tgt[0, 0, 0] = 2.0  # 2 m off in x
+    reg, _ = L.agent_forecast_loss(anchor, torch.ones(1, 2), tgt, torch.tensor([[True, False]]),
+                                   torch.ones(1, 2, dtype=torch.bool))
+    assert reg.item() == pytest.approx(2.0 * L.ANCHOR_WEIGHTS[0])
+
+
+def test_frame_helpers_match_the_host_geometry():
+    rng = np.random.default_rng(0)
+    anchors = rng.normal(size=(2, 4, 11))
+    yaw = rng.uniform(-np.pi, np.pi, (2, 4))
+    anchors[..., 6], anchors[..., 7] = np.sin(yaw), np.cos(yaw)
+    pose = np.array([[3.0, -1.0, 0.4], [-2.0, 5.0, -2.0]])
+    got = L.carry_anchors(torch.tensor(anchors), torch.tensor(pose)).numpy()
+    for b in range(2):
+        np.testing.assert_allclose(got[b], transform_anchors(anchors[b], pose[b]), atol=1e-9)
+    pts = rng.normal(size=(2, 3, 5, 2))
+    np.testing.assert_allclose(L.carry_points(torch.tensor(pts), torch.tensor(pose)).numpy()[1],
+                               to_parent(pts[1], pose[1]), atol=1e-9)
+    np.testing.assert_allclose(L.local_points(torch.tensor(pts), torch.tensor(pose)).numpy()[0],
+                               to_local(pts[0], pose[0]), atol=1e-9)
+
+
+def test_kmeans_finds_separated_clusters():
+    rng = np.random.default_rng(1)
+    centres = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    x = np.concatenate([c + 0.1 * rng.normal(size=(50, 2)) for c in centres])
+    got = kmeans(x, 3, seed=0)
+    assert np.abs(np.sort(got, axis=0) - np.sort(centres, axis=0)).max() < 0.1
+
+
+def test_map_matching_follows_a_line_that_is_cut_and_extended():
+    line = np.stack([np.linspace(-30, 30, 20), np.zeros(20)], -1)  # a divider along the ego's lane
+    ahead = np.stack([np.linspace(-10, 50, 20), np.zeros(20)], -1)  # the same divider 2 s later
+    other = ahead + [0.0, 3.5]  # the next divider
+    cur = np.stack([line, line + [0.0, 3.5]])
+    fut = np.stack([other, ahead])
+    pairs = match_map(cur, np.array([0, 0]), np.array([True, True]), fut, np.array([0, 0]), np.array([True, True]))
+    assert sorted(pairs) == [(0, 1), (1, 0)]
+    # different classes never match; far lines never match
+    assert match_map(cur, np.array([0, 0]), np.array([True, True]), fut, np.array([2, 2]), np.array([True, True])) == []
+    assert match_map(cur, np.array([0, 0]), np.array([True, False]), fut + [0.0, 20.0], np.array([0, 0]),
+                     np.array([True, True])) == []
+
+
+# --------------------------------------------------------------------------------------
+# tiny-config runs
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("train-cache")
+
+
+def _config(cache, **kw) -> TrainConfig:
+    base = dict(config="tiny", data=(f"{NUSCENES_0061}@0,1", f"{NGSIM_SCENE}@0"), stages=(1, 2, 3), steps=(3, 3, 2),
+                batch=(3, 2, 2), warmup=2, log_every=1, save_every=0, cache=str(cache))
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _weights(path) -> dict[str, torch.Tensor]:
+    _, stages, _ = load_checkpoint(path)
+    return {f"{n}.{k}": v for n, s in stages.items() for k, v in s.state_dict().items()}
+
+
+def test_a_few_steps_lower_the_loss(cache, tmp_path):
+    tc = _config(cache, data=(f"{NUSCENES_0061}@0",), stages=(1,), steps=(40, 1, 1), batch=(4, 1, 1), lr=(3e-3,) * 3,
+                 warmup=1)
+    t = Trainer(tc, tmp_path / "m.safetensors", threads=1, progress=False)
+    t.run()
+    loss = [h["loss"] for h in t.history]
+    assert np.mean(loss[-8:]) < 0.7 * np.mean(loss[:8]), loss
+    # the k-means anchors went into every head
+    _, stages, info = load_checkpoint(tmp_path / "m.safetensors")
+    heads = [m for s in stages.values() for m in s.modules() if isinstance(m, (MotionHead, PlanHead))]
+    assert len(heads) == 6 and info["anchors"]["motion"] > 0
+    torch.testing.assert_close(stages["baseline_head"].motion.anchors, stages["motion_refiner"].motion.anchors)
+
+
+def test_resume_continues_exactly_and_a_seed_is_deterministic(cache, tmp_path):
+    tc = _config(cache)
+    straight = Trainer(tc, tmp_path / "a.safetensors", threads=1, progress=False)
+    straight.run()
+    again = Trainer(tc, tmp_path / "b.safetensors", threads=1, progress=False)
+    again.run()
+    wa, wb = _weights(tmp_path / "a.safetensors"), _weights(tmp_path / "b.safetensors")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa), "same seed, different weights"
+    # interrupted inside stage 2 (rollout caches and memory queues in flight), then resumed
+    part = Trainer(tc, tmp_path / "c.safetensors", threads=1, progress=False)
+    assert part.run(until=4) is None
+    resumed = Trainer.resume(part.state_path, tmp_path / "c.safetensors", threads=1, progress=False)
+    assert (resumed.stage_index, resumed.step) == (1, 1)
+    resumed.run()
+    wc = _weights(tmp_path / "c.safetensors")
+    diff = [k for k in wa if not torch.equal(wa[k], wc[k])]
+    assert not diff, f"resumed run differs in {diff[:5]}"
+    # another seed gives other weights
+    other = Trainer(_config(cache, seed=1, stages=(1,)), tmp_path / "d.safetensors", threads=1, progress=False)
+    other.run()
+    wd = _weights(tmp_path / "d.safetensors")
+    assert not torch.equal(wa["baseline_head.plan.reg.0.weight"], wd["baseline_head.plan.reg.0.weight"])
+
+
+def test_training_state_refuses_a_model_checkpoint(cache, tmp_path):
+    from sparseworld.runtime.errors import SparseWorldError
+    t = Trainer(_config(cache, stages=(1,), steps=(1, 1, 1)), tmp_path / "m.safetensors", threads=1, progress=False)
+    t.run()
+    with pytest.raises(SparseWorldError, match="use --init"):
+        Trainer.resume(tmp_path / "m.safetensors", tmp_path / "x.safetensors")
+
+
+def test_ddp_with_two_processes(cache, tmp_path):
+    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
+    if torchrun is None:
+        pytest.skip("torchrun is not installed next to this python")
+    out = tmp_path / "ddp.safetensors"
+    cmd = [torchrun, "--nproc_per_node", "2", "--master_port", "29533", "-m", "sparseworld", "train", "--config", "tiny",
+           "--data", f"{NUSCENES_0061}@0,1", f"{NGSIM_SCENE}@0", "--val", "--steps", "2", "2", "2", "--batch", "2",
+           "--cache", str(cache), "--out", str(out), "--threads", "1", "--no-progress", "--save-every", "0"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    _, _, info = load_checkpoint(out)
+    assert info["processes"] == 2 and info["stages_done"] == [1, 2, 3]
+    assert all(np.isfinite(h["loss"]) for h in info["loss_history"])
