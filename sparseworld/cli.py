@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from sparseworld import __version__, cmd_demo, cmd_export, cmd_run
+from sparseworld.bench import command as bench_command
 from sparseworld.runtime.errors import SparseWorldError
 
 _EPILOG = """\
@@ -149,23 +150,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-# Subcommands delivered by later work: (name, one-line help, what it will do).
-_PLANNED = {
-    "train": ("train the PyTorch stages on real and SUMO scenes",
-              "Staged training (baseline head, world model, refiners with the Safety-Critical Loss) "
-              "into a safetensors checkpoint."),
-    "bench": ("the paper's efficiency table, measured on this machine",
-              "Latency (p50/p90/p99) and memory of the baseline head, the 4-frame generation, the "
-              "refiners and trajectory selection, side by side with PyTorch."),
-}
-
-
-def _cmd_planned(args: argparse.Namespace) -> int:
-    print(f"sparseworld {args.command}: not available in this version yet ({_PLANNED[args.command][1]})",
-          file=sys.stderr)
-    return 2
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sparseworld", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_EPILOG,
@@ -173,14 +157,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "without PyTorch.")
     parser.add_argument("--version", action="version", version=f"sparseworld {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    from sparseworld.models.training.command import add_parser as _add_train  # torch-free until it runs
     _add_data(sub)
+    _add_train(sub)
     cmd_export.add_parser(sub)
     cmd_run.add_parser(sub)
-    cmd_demo.add_parser(sub)
     _add_eval(sub)
-    for name, (summary, detail) in _PLANNED.items():
-        p = sub.add_parser(name, help=summary, description=f"{summary[0].upper()}{summary[1:]}. {detail}")
-        p.set_defaults(func=_cmd_planned)
+    bench_command.add_parser(sub)
+    cmd_demo.add_parser(sub)
     return parser
 
 

@@ -1,0 +1,152 @@
+"""``sparseworld train``: staged training into a safetensors checkpoint."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from sparseworld.paths import shipped_scenes
+
+# The training scenes of the shipped small model (nuScenes-mini: one or two scenes per map;
+# the other five stay out of training for evaluation).
+NUSCENES_TRAIN = ("scene-0061", "scene-0103", "scene-0655", "scene-0796", "scene-1077")
+SUMO_TRAIN = Path("out/sumo_train")
+SUMO_COMMAND = "sparseworld data sumo --out out/sumo_train --scenes 60 --seed 1"
+
+
+def default_data() -> list[str]:
+    root = shipped_scenes()
+    return ([f"{SUMO_TRAIN}@0,2"] + [str(root / "ngsim" / "train")]
+            + [str(root / "nuscenes-mini" / f"sd_nuscenes_{s}.pkl") for s in NUSCENES_TRAIN])
+
+
+_DESCRIPTION = """\
+Train the five stages in three stages, each with AdamW, warm-up, cosine decay and gradient
+clipping, into one safetensors checkpoint (weights + config, loads without running code):
+
+  1 baseline  the baseline head: SparseDrive's winner-take-all motion loss over 6 modes and
+              the planning loss over the modes of the ground-truth command, ego status L1
+  2 world     Sparse Dreamer + Future Motion Planner, baseline frozen, rolled out for f steps
+              as at inference; future agents supervised by track identity (focal + L1),
+              future map elements by matched polylines (focal + point-wise L1)
+  3 refiners  motion and planning refiners, world model frozen, plus the Safety-Critical Loss
+
+Mode anchors come from k-means over the training trajectories before stage 1. Training
+streams every scene keyframe by keyframe with its own Instance Memory Queue, as inference
+does. A training state (weights, optimizer, stream positions and memory queues) is saved
+every --save-every steps next to --out; --resume continues from it exactly. Deterministic
+for a seed and a thread count. Under torchrun every process streams its own share of the
+sequences and gradients are averaged (DDP, gloo):
+
+  torchrun --nproc_per_node 2 -m sparseworld train --config tiny ...
+"""
+
+_EPILOG = f"""\
+data sources: a folder of ScenarioNet *.pkl scenes or one *.pkl file, optionally suffixed
+with the keyframe offsets to walk, e.g. out/sumo_train@0,2 (default: all five offsets
+0-4 of a 10 Hz scene). Offsets {{0, 2}} see exact inputs (--oracle-offsets), the others the
+camera-like perception stand-in with a seed that varies with the offset.
+
+default data: {SUMO_TRAIN}@0,2 (make it with: {SUMO_COMMAND}),
+the NGSIM train split and the nuScenes-mini scenes {', '.join(NUSCENES_TRAIN[:3])},
+{', '.join(NUSCENES_TRAIN[3:])} (the other five are held out); default validation (model
+selection: each stage keeps its weights with the lowest validation loss, never trained
+on): the NGSIM val split.
+
+retrain the shipped model (about an hour on 2 CPU cores):
+  {SUMO_COMMAND}
+  sparseworld train --config small --out checkpoints/small.safetensors
+"""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("train", help="train the PyTorch stages on real and SUMO scenes",
+                       description=_DESCRIPTION, epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("model and data")
+    g.add_argument("--config", default="small", choices=("tiny", "small", "paper"),
+                   help="model size (runtime/config.py; default small)")
+    g.add_argument("--data", nargs="+", default=None, metavar="SRC",
+                   help="training scenes: folders or *.pkl files, each optionally SRC@offsets (default: see below)")
+    g.add_argument("--val", nargs="*", default=None, metavar="SRC",
+                   help="validation scenes for model selection (default: the NGSIM val split; none: --val)")
+    g.add_argument("--cache", type=Path, default=Path("out/train-cache"),
+                   help="where built training frames are cached (default out/train-cache)")
+    g.add_argument("--oracle-offsets", nargs="*", type=int, default=[0, 2], metavar="K",
+                   help="keyframe offsets built with exact inputs; the others get camera-like noise (default 0 2)")
+    s = p.add_argument_group("schedule")
+    s.add_argument("--stages", nargs="+", type=int, default=[1, 2, 3], choices=(1, 2, 3),
+                   help="stages to run, in order (default 1 2 3)")
+    s.add_argument("--steps", nargs=3, type=int, default=[2500, 700, 1200], metavar=("S1", "S2", "S3"),
+                   help="optimizer steps of stages 1, 2, 3 (default 2500 700 1200)")
+    s.add_argument("--batch", nargs="+", type=int, default=[16, 8, 8], metavar="B",
+                   help="rows per process and step: one value, or one per stage (default 16 8 8)")
+    s.add_argument("--lr", nargs="+", type=float, default=[4e-4, 3e-4, 3e-4], metavar="LR",
+                   help="peak learning rate: one value, or one per stage (default 4e-4 3e-4 3e-4)")
+    s.add_argument("--weight-decay", type=float, default=1e-3, help="AdamW weight decay (default 1e-3)")
+    s.add_argument("--clip", type=float, default=10.0, help="gradient norm clip (default 10)")
+    s.add_argument("--warmup", type=int, default=50, help="linear warm-up steps of each stage (default 50)")
+    s.add_argument("--theta", type=float, default=0.5, help="safety margin of the Safety-Critical Loss, m (0.5)")
+    s.add_argument("--val-every", type=int, default=250,
+                   help="validate every N steps and keep each stage's best weights (default 250; 0: at stage ends only)")
+    o = p.add_argument_group("output and runs")
+    o.add_argument("--out", type=Path, default=None,
+                   help="checkpoint to write (default out/train/CONFIG.safetensors)")
+    o.add_argument("--state", type=Path, default=None,
+                   help="training state for --resume (default: next to --out, *.train-state.safetensors)")
+    o.add_argument("--save-every", type=int, default=200, help="steps between training-state saves (default 200)")
+    o.add_argument("--log-every", type=int, default=25, help="steps per entry of the loss history (default 25)")
+    o.add_argument("--resume", type=Path, default=None, metavar="STATE",
+                   help="continue an interrupted run exactly from its training state")
+    o.add_argument("--init", type=Path, default=None, metavar="CKPT",
+                   help="start from a checkpoint's weights (e.g. --init small.safetensors --stages 3)")
+    o.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the data order (default 0)")
+    o.add_argument("--threads", type=int, default=None,
+                   help="torch threads per process (default: all cores divided by the processes)")
+    o.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def _per_stage(values: list, name: str) -> tuple:
+    if len(values) == 1:
+        return tuple(values) * 3
+    if len(values) != 3:
+        raise SystemExit(f"sparseworld train: {name} takes one value or three (one per stage)")
+    return tuple(values)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .loop import Trainer, TrainConfig, init_distributed
+
+    d = init_distributed()
+    threads = args.threads or max(1, (os.cpu_count() or 1) // d.world)
+    out = args.out or Path("out/train") / f"{args.config}.safetensors"
+    if args.resume:
+        trainer = Trainer.resume(args.resume, out, threads=threads, progress=not args.no_progress, d=d)
+    else:
+        data = args.data or default_data()
+        sumo = str(SUMO_TRAIN)
+        if args.data is None and not SUMO_TRAIN.is_dir():
+            raise SystemExit(f"sparseworld train: the default data includes SUMO scenes in {sumo}; make them "
+                             f"first: {SUMO_COMMAND} (or pass --data)")
+        val = [str(shipped_scenes() / "ngsim" / "val")] if args.val is None else args.val
+        tc = TrainConfig(config=args.config, data=tuple(data), val=tuple(val), stages=tuple(args.stages),
+                         steps=tuple(args.steps), batch=_per_stage(args.batch, "--batch"),
+                         lr=_per_stage(args.lr, "--lr"), weight_decay=args.weight_decay, warmup=args.warmup,
+                         clip=args.clip, seed=args.seed, oracle_offsets=tuple(args.oracle_offsets), theta=args.theta,
+                         val_every=args.val_every, log_every=args.log_every, save_every=args.save_every,
+                         cache=str(args.cache))
+        trainer = Trainer(tc, out, state_path=args.state, init=args.init, threads=threads,
+                          progress=not args.no_progress, d=d)
+    path = trainer.run()
+    if d.main:
+        last = {}
+        for h in trainer.history:
+            last[h["stage"]] = h
+        for stage, h in sorted(last.items()):
+            shown = ", ".join(f"{k} {v:.3f}" for k, v in h.items() if k not in ("stage", "step", "lr", "seconds"))
+            print(f"stage {stage} step {h['step']}: {shown}")
+        print(f"wrote {path} ({trainer.elapsed / 60:.1f} min, {d.world} process(es)); training state "
+              f"{trainer.state_path}", file=sys.stdout)
+    return 0

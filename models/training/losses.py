@@ -1,0 +1,154 @@
+"""The training losses of the three stages (torch, batched, masked).
+
+- Motion (SparseDrive): winner-take-all over the K modes. The best mode of an agent is the
+  one with the smallest mean displacement over the valid future steps; L1 on that mode's
+  trajectory and cross-entropy of the mode probabilities towards it.
+- Planning: the same over the plan modes of the ground-truth command only, plus L1 on the
+  predicted ego status.
+- Forecasting (world model): agents supervised by track identity, map elements by matched
+  polylines (targets aligned to the slots by ``data.frame_record``): focal loss on the
+  confidence of every occupied slot (target 1 where the slot's instance is still perceived
+  at that horizon), weighted L1 on the matched anchors, point-wise L1 on the matched
+  polylines (the better of both point orders).
+
+All positions are compared in the current ego frame (predictions of the predicted ego
+frames are carried back with the rollout's own ego poses, as the runtime does).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+_P_EPS = 1e-6
+
+# L1 weights of the 11 anchor fields [x, y, z, log l, log w, log h, sin, cos, vx, vy, vz]
+ANCHOR_WEIGHTS = (1.0, 1.0, 0.2, 0.5, 0.5, 0.2, 0.5, 0.5, 0.5, 0.5, 0.0)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    motion_reg: float = 1.0
+    motion_cls: float = 0.5
+    plan_reg: float = 1.0
+    plan_cls: float = 0.5
+    plan_status: float = 0.5
+    agent_reg: float = 1.0
+    agent_cls: float = 2.0
+    map_reg: float = 1.0
+    map_cls: float = 2.0
+    future_plan_reg: float = 0.5
+    future_plan_cls: float = 0.25
+    scl: float = 1.0
+
+
+def _mean(total: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    return total / count.clamp_min(1).to(total.dtype)
+
+
+def winner_take_all(trajs: torch.Tensor, probs: torch.Tensor, target: torch.Tensor, mask: torch.Tensor):
+    """L1 of the best mode and cross-entropy towards it.
+
+    ``trajs [..., K, T, 2]``, ``probs [..., K]``, ``target [..., T, 2]``, ``mask [..., T]``.
+    Rows without a valid step are left out. Returns (reg, cls, best [...]).
+    """
+    m = mask.to(trajs.dtype)
+    steps = m.sum(-1)  # [...]
+    disp = torch.linalg.vector_norm(trajs - target[..., None, :, :], dim=-1)  # [..., K, T]
+    ade = (disp * m[..., None, :]).sum(-1) / steps[..., None].clamp_min(1)  # [..., K]
+    best = ade.detach().argmin(-1)  # [...]
+    pick = best[..., None, None, None].expand(*best.shape, 1, *trajs.shape[-2:])
+    best_traj = torch.gather(trajs, -3, pick)[..., 0, :, :]  # [..., T, 2]
+    rows = steps > 0
+    reg = _mean(((best_traj - target).abs().sum(-1) * m).sum(), m.sum())
+    p_best = torch.gather(probs, -1, best[..., None])[..., 0]
+    cls = _mean((-torch.log(p_best.clamp_min(_P_EPS)) * rows).sum(), rows.sum())
+    return reg, cls, best
+
+
+def motion_loss(motion, motion_score, future, future_mask, agent_mask):
+    """Agent motion ``[B, A, K, T, 2]`` against the recorded futures ``[B, A, T, 2]`` (masks ``[B, A, T]``)."""
+    mask = future_mask & agent_mask[..., None]
+    reg, cls, _ = winner_take_all(motion, motion_score, future, mask)
+    return reg, cls
+
+
+def command_plans(plan: torch.Tensor, score: torch.Tensor, command: torch.Tensor):
+    """The modes of the given command: ``[B, Kp, P, 2]``, ``[B, Kp]``."""
+    b = torch.arange(plan.shape[0])
+    return plan[b, command], score[b, command]
+
+
+def plan_loss(plan, plan_score, command, ego_future, ego_future_mask):
+    """Plans ``[B, C, Kp, P, 2]``: winner-take-all over the modes of the ground-truth command."""
+    trajs, probs = command_plans(plan, plan_score, command)
+    reg, cls, _ = winner_take_all(trajs, probs, ego_future, ego_future_mask)
+    return reg, cls
+
+
+def status_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """L1 of the predicted ego status ``[B, 3]`` (vx, vy, yaw rate)."""
+    return (pred - target).abs().sum(-1).mean()
+
+
+def focal_loss(prob: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gamma: float = 2.0,
+               alpha: float = 0.5) -> torch.Tensor:
+    """Sigmoid focal loss computed from probabilities, mean over ``mask``."""
+    p = prob.clamp(_P_EPS, 1 - _P_EPS)
+    t = target.to(p.dtype)
+    p_t = p * t + (1 - p) * (1 - t)
+    a_t = alpha * t + (1 - alpha) * (1 - t)
+    loss = -a_t * (1 - p_t) ** gamma * torch.log(p_t)
+    m = mask.to(p.dtype)
+    return 2.0 * _mean((loss * m).sum(), m.sum())  # x2: alpha 0.5 halves both classes
+
+
+def agent_forecast_loss(anchor, score, target, found, valid):
+    """Forecast agents ``[B, A, 11]`` (current ego frame) and confidences ``[B, A]`` of one horizon."""
+    w = anchor.new_tensor(ANCHOR_WEIGHTS)
+    pos = found & valid
+    reg = _mean(((anchor - target).abs() * w).sum(-1)[pos].sum(), pos.sum())
+    cls = focal_loss(score, pos, valid)
+    return reg, cls
+
+
+def map_forecast_loss(points, score, target, found, valid):
+    """Forecast polylines ``[B, M, Q, 2]`` (current ego frame) and confidences ``[B, M]`` of one horizon."""
+    pos = found & valid
+    fwd = (points - target).abs().sum(-1).mean(-1)  # [B, M]
+    rev = (points - target.flip(-2)).abs().sum(-1).mean(-1)
+    reg = _mean(torch.minimum(fwd, rev)[pos].sum(), pos.sum())
+    cls = focal_loss(score, pos, valid)
+    return reg, cls
+
+
+# --------------------------------------------------------------------------------------
+# frames (torch twins of runtime.geometry for batched poses; poses carry no gradient)
+
+
+def _rot(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1)
+
+
+def carry_anchors(anchor: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """Anchors ``[B, A, 11]`` of the frame of ``pose [B, 3]`` expressed in its parent frame."""
+    c, s = torch.cos(pose[:, None, 2]), torch.sin(pose[:, None, 2])  # [B, 1]
+    xy = _rot(anchor[..., 0:2], c, s) + pose[:, None, 0:2]
+    sin = s * anchor[..., 7] + c * anchor[..., 6]
+    cos = c * anchor[..., 7] - s * anchor[..., 6]
+    vel = _rot(anchor[..., 8:10], c, s)
+    return torch.cat([xy, anchor[..., 2:6], sin[..., None], cos[..., None], vel, anchor[..., 10:11]], -1)
+
+
+def carry_points(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """Points ``[B, ..., 2]`` of the frame of ``pose [B, 3]`` expressed in its parent frame."""
+    shape = (pose.shape[0],) + (1,) * (points.dim() - 2)
+    c, s = torch.cos(pose[:, 2]).reshape(shape), torch.sin(pose[:, 2]).reshape(shape)
+    return _rot(points, c, s) + pose[:, 0:2].reshape(*shape, 2)
+
+
+def local_points(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """Points ``[B, ..., 2]`` of the parent frame expressed in the frame of ``pose [B, 3]``."""
+    shape = (pose.shape[0],) + (1,) * (points.dim() - 2)
+    c, s = torch.cos(pose[:, 2]).reshape(shape), torch.sin(pose[:, 2]).reshape(shape)
+    return _rot(points - pose[:, 0:2].reshape(*shape, 2), c, -s)

@@ -1,0 +1,165 @@
+"""The Safety-Critical Loss, differentiable in torch (the training twin of ``runtime/safety.py``).
+
+SAV (the safety adjustment vector) of a plan step t, for the ego box at the plan's point
+tau_t and the agent boxes k of that step (``runtime/safety.py`` computes the same with
+numpy + python-fcl for Adaptive Trajectory Selection; ``tests/test_scl.py`` checks that
+both agree to 1e-4):
+
+- ego heading psi_t = atan2(tau_t - tau_{t-1}) with tau_0 = the origin, keeping the
+  previous heading (psi_0 = 0) when the step is shorter than ``MIN_HEADING_STEP``;
+  ego box centre = tau_t + center_offset * (cos psi_t, sin psi_t), size (length, width);
+- d_k = signed distance of the two rectangles: the distance between their closest points
+  when disjoint, minus the penetration depth (minimum translation distance) when they
+  overlap; n_k = the unit vector from the agent towards the ego (closest points when
+  disjoint, the minimum-translation direction that pushes the ego out when overlapping);
+- v_t = sum over the agents with d_k < theta of (theta - d_k) n_k;
+- L_scl = sum_t ||v_t|| / #{t : ||v_t|| > 0}, zero when no step needs adjusting.
+
+Everything is batched over leading dimensions and differentiable with respect to the
+ego trajectory (positions and, through the headings, their differences).
+"""
+from __future__ import annotations
+
+import torch
+
+MIN_HEADING_STEP = 0.2  # m: a shorter plan step keeps the previous heading
+DEFAULT_THETA = 0.5  # m: the safety margin
+_EPS = 1e-12
+
+
+def trajectory_headings(traj: torch.Tensor, start: torch.Tensor | None = None,
+                        start_yaw: torch.Tensor | float = 0.0) -> torch.Tensor:
+    """Headings ``[..., P]`` of a trajectory ``[..., P, 2]``: the direction from the previous point
+    (``start [..., 2]``, default the origin, before the first); a step shorter than
+    ``MIN_HEADING_STEP`` keeps the previous heading (``start_yaw`` before the first move)."""
+    prev_pt = torch.zeros_like(traj[..., 0, :]) if start is None else start.to(traj.dtype).expand_as(traj[..., 0, :])
+    prev_yaw = torch.as_tensor(start_yaw, dtype=traj.dtype).expand_as(traj[..., 0, 0])
+    out = []
+    for t in range(traj.shape[-2]):
+        step = traj[..., t, :] - prev_pt
+        length = torch.sqrt((step * step).sum(-1) + _EPS)
+        moving = length >= MIN_HEADING_STEP
+        # atan2 of a safe vector where the step is too short (its value is discarded there)
+        safe = torch.where(moving[..., None], step, torch.ones_like(step))
+        prev_yaw = torch.where(moving, torch.atan2(safe[..., 1], safe[..., 0]), prev_yaw)
+        out.append(prev_yaw)
+        prev_pt = traj[..., t, :]
+    return torch.stack(out, -1)
+
+
+def box_corners(center: torch.Tensor, yaw: torch.Tensor, length: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
+    """Corners ``[..., 4, 2]`` (counter-clockwise) of boxes ``center [..., 2]``, ``yaw [...]``."""
+    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]  # [..., 1]
+    u = center.new_tensor([1.0, -1.0, -1.0, 1.0]) * (length[..., None] / 2)  # [..., 4] along the heading
+    v = center.new_tensor([1.0, 1.0, -1.0, -1.0]) * (width[..., None] / 2)  # [..., 4] across
+    return torch.stack([center[..., None, 0] + c * u - s * v, center[..., None, 1] + s * u + c * v], -1)
+
+
+def _closest_on_segments(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Closest points on segments ``a -> b [..., 1, E, 2]`` to points ``p [..., V, 1, 2]``: ``[..., V, E, 2]``."""
+    ab = b - a
+    t = ((p - a) * ab).sum(-1) / ((ab * ab).sum(-1) + _EPS)
+    return a + t.clamp(0.0, 1.0)[..., None] * ab
+
+
+def signed_distance(ego: torch.Tensor, agent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Signed distance ``[...]`` and unit direction ``[..., 2]`` (agent -> ego) of rectangles given as
+    corners ``[..., 4, 2]`` (counter-clockwise). Negative distance: penetration depth."""
+    # --- disjoint: the closest pair among vertex-edge pairs of both polygons
+    ego_edges = (ego[..., None, :, :], torch.roll(ego, -1, dims=-2)[..., None, :, :])  # [..., 1, 4, 2] each
+    agent_edges = (agent[..., None, :, :], torch.roll(agent, -1, dims=-2)[..., None, :, :])
+    q_agent = _closest_on_segments(ego[..., :, None, :], *agent_edges)  # [..., 4 ego vertices, 4 agent edges, 2]
+    q_ego = _closest_on_segments(agent[..., :, None, :], *ego_edges)  # [..., 4 agent vertices, 4 ego edges, 2]
+    vec = torch.cat([(ego[..., :, None, :] - q_agent).flatten(-3, -2),
+                     (q_ego - agent[..., :, None, :]).flatten(-3, -2)], -2)  # [..., 32, 2] agent point -> ego point
+    dist = torch.sqrt((vec * vec).sum(-1) + _EPS)  # [..., 32]
+    best = dist.argmin(-1, keepdim=True)
+    d_out = torch.gather(dist, -1, best)[..., 0]
+    v_out = torch.gather(vec, -2, best[..., None].expand(*best.shape, 2))[..., 0, :]
+    n_out = v_out / d_out[..., None]
+    # --- overlapping: separating-axis test over the 4 edge normals; the smallest overlap is the MTV
+    def axes(corners):
+        e = corners[..., 1:3, :] - corners[..., 0:2, :]  # two adjacent edges [..., 2, 2]
+        e = e / torch.sqrt((e * e).sum(-1, keepdim=True) + _EPS)
+        return torch.stack([-e[..., 1], e[..., 0]], -1)  # their normals
+
+    ax = torch.cat([axes(ego), axes(agent)], -2)  # [..., 4 axes, 2]
+    pe = torch.einsum("...vd,...ad->...av", ego, ax)  # [..., 4 axes, 4 vertices]
+    pa = torch.einsum("...vd,...ad->...av", agent, ax)
+    push_plus = pa.amax(-1) - pe.amin(-1)  # move the ego along +axis by this much to separate
+    push_minus = pe.amax(-1) - pa.amin(-1)  # ... or along -axis by this much
+    overlap = torch.minimum(push_plus, push_minus)  # [..., 4]
+    inside = (overlap > 0).all(-1)
+    depth, which = overlap.min(-1)
+    sign = torch.where(push_plus <= push_minus, 1.0, -1.0).to(ego.dtype)  # [..., 4]
+    mtv_dir = torch.gather(ax * sign[..., None], -2, which[..., None, None].expand(*which.shape, 1, 2))[..., 0, :]
+    d = torch.where(inside, -depth, d_out)
+    n = torch.where(inside[..., None], mtv_dir, n_out)
+    return d, n
+
+
+def sav_vectors(ego_xy: torch.Tensor, ego_size, center_offset, agent_boxes: torch.Tensor,
+                agent_mask: torch.Tensor, theta: float = DEFAULT_THETA) -> torch.Tensor:
+    """Safety adjustment vectors ``[..., P, 2]`` of ego trajectories ``ego_xy [..., P, 2]``.
+
+    ``ego_size``: (length, width), a pair or a tensor ``[..., 2]`` (per trajectory);
+    ``center_offset``: metres from the reference point to the box centre, scalar or ``[...]``;
+    ``agent_boxes [..., P, K, 5]`` as (x, y, yaw, length, width) per plan step; ``agent_mask [..., P, K]``.
+    """
+    lead = ego_xy.shape[:-2]
+    size = torch.as_tensor(ego_size, dtype=ego_xy.dtype).expand(*lead, 2)
+    offset = torch.as_tensor(center_offset, dtype=ego_xy.dtype).expand(lead)
+    yaw = trajectory_headings(ego_xy)  # [..., P]
+    heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
+    centre = ego_xy + offset[..., None, None] * heading  # [..., P, 2]
+    ego = box_corners(centre, yaw, size[..., None, 0].expand_as(yaw), size[..., None, 1].expand_as(yaw))
+    k = agent_boxes.shape[-2]
+    ego = ego[..., None, :, :].expand(*ego.shape[:-2], k, 4, 2)  # [..., P, K, 4, 2]
+    agent = box_corners(agent_boxes[..., 0:2], agent_boxes[..., 2], agent_boxes[..., 3], agent_boxes[..., 4])
+    d, n = signed_distance(ego, agent.to(ego.dtype))  # [..., P, K], [..., P, K, 2]
+    active = agent_mask & (d < theta)
+    push = torch.where(active, theta - d, torch.zeros_like(d))
+    return (push[..., None] * n).sum(-2)
+
+
+def safety_critical_loss(vectors: torch.Tensor) -> torch.Tensor:
+    """L_scl ``[...]`` of SAVs ``[..., P, 2]``: sum of the norms over the steps that need adjusting,
+    divided by their number (0 where none does)."""
+    sq = (vectors * vectors).sum(-1)
+    nonzero = sq > 0
+    norm = torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+    return norm.sum(-1) / nonzero.sum(-1).clamp_min(1).to(norm.dtype)
+
+
+# --------------------------------------------------------------------------------------
+# the agent boxes the loss is computed against during training
+
+
+def forecast_boxes(current_anchor: torch.Tensor, forecast_anchor: torch.Tensor, plan_steps: int,
+                   dt: float) -> torch.Tensor:
+    """Agent boxes ``[B, P, A, 5]`` (x, y, yaw, length, width; current ego frame) from the world model.
+
+    Plan step t (1-based) uses the forecast of rollout step t (``forecast_anchor [B, f, A, 11]``,
+    carried into the current ego frame) while t <= f, and beyond it the last forecast advanced
+    by its own velocity. ``current_anchor [B, A, 11]`` gives the box sizes (the current frame's).
+    """
+    f = forecast_anchor.shape[1]
+    size = torch.exp(current_anchor[..., 3:5])  # [B, A, 2]
+    steps = []
+    for t in range(1, plan_steps + 1):
+        a = forecast_anchor[:, min(t, f) - 1]  # [B, A, 11]
+        xy = a[..., 0:2] + a[..., 8:10] * (max(t - f, 0) * dt)
+        yaw = torch.atan2(a[..., 6], a[..., 7])
+        steps.append(torch.cat([xy, yaw[..., None], size], -1))
+    return torch.stack(steps, 1)
+
+
+def motion_boxes(motion: torch.Tensor, motion_score: torch.Tensor, anchor: torch.Tensor, plan_steps: int) -> torch.Tensor:
+    """Agent boxes ``[B, P, A, 5]`` along each agent's best motion mode (as ``runtime.selection.forecast_boxes``):
+    ``motion [B, A, K, T, 2]``, ``motion_score [B, A, K]``, ``anchor [B, A, 11]``; heading along the motion."""
+    best = motion_score.argmax(-1)  # [B, A]
+    pick = best[..., None, None, None].expand(*best.shape, 1, *motion.shape[-2:])
+    path = torch.gather(motion, 2, pick)[:, :, 0, :plan_steps]  # [B, A, P, 2]
+    yaw = trajectory_headings(path, anchor[..., 0:2], torch.atan2(anchor[..., 6], anchor[..., 7]))  # [B, A, P]
+    size = torch.exp(anchor[..., None, 3:5]).expand(*path.shape[:-1], 2)
+    return torch.cat([path, yaw[..., None], size], -1).transpose(1, 2)
