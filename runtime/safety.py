@@ -74,29 +74,67 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> tup
     return float(d), (push / norm if norm > 1e-12 else np.array([1.0, 0.0]))
 
 
-def _near(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
-    """Agents whose bounding circle comes within ``margin`` of the ego's (cheap broad filter)."""
-    r_ego = 0.5 * np.hypot(ego[3], ego[4])
-    r = 0.5 * np.hypot(agents[:, 3], agents[:, 4])
-    gap = np.hypot(agents[:, 0] - ego[0], agents[:, 1] - ego[1]) - r - r_ego
-    return np.flatnonzero(mask & (gap < margin))
+def ego_objects_of(ego: np.ndarray) -> list:
+    """fcl objects of ego boxes ``[P, 5]``."""
+    return [_object(b) for b in ego]
+
+
+def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
+    """``[P, K]``: agents whose bounding circle comes within ``margin`` of the ego box's at that
+    step (ego ``[P, 5]`` or ``[C, P, 5]`` for any of C trajectories; agents ``[P, K, 5]``)."""
+    ego = ego.reshape(-1, *ego.shape[-2:])  # [C, P, 5]
+    r_ego = 0.5 * np.hypot(ego[..., 3], ego[..., 4])[..., None]  # [C, P, 1]
+    r = 0.5 * np.hypot(agents[..., 3], agents[..., 4])  # [P, K]
+    gap = np.hypot(agents[..., 0] - ego[..., 0, None], agents[..., 1] - ego[..., 1, None]) - r - r_ego
+    return mask & (gap < margin).any(axis=0)
+
+
+class Obstacles:
+    """Agent boxes ``[P, K, 5]`` of one forecast; their fcl objects are made once, when first needed."""
+
+    def __init__(self, boxes: np.ndarray, mask: np.ndarray):
+        self.boxes, self.mask = np.asarray(boxes, np.float64), np.asarray(mask, bool)
+        self._objects: dict[tuple[int, int], fcl.CollisionObject] = {}
+
+    def object(self, t: int, k: int) -> fcl.CollisionObject:
+        obj = self._objects.get((t, k))
+        if obj is None:
+            obj = self._objects[(t, k)] = _object(self.boxes[t, k])
+        return obj
+
+    def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: list | None = None) -> np.ndarray:
+        """Safety Adjustment Vectors ``[P, 2]`` of ego boxes ``[P, 5]`` (see the module docstring);
+        ``ego_objects``: their fcl objects, if the caller made them already."""
+        out = np.zeros((len(ego), 2))
+        objs = ego_objects or ego_objects_of(ego)
+        for t, k in np.argwhere(near_mask(ego, self.boxes, self.mask, theta)):
+            d, n = signed_distance(objs[t], self.object(t, k))
+            if d < theta:
+                out[t] += (theta - d) * n
+        return out
+
+    def collisions(self, egos: np.ndarray, ego_objects: list | None = None) -> np.ndarray:
+        """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box at step t? One python-fcl
+        broadphase manager per step holds the agents near any of the C trajectories."""
+        egos = egos.reshape(-1, *egos.shape[-2:])
+        objs = ego_objects or [ego_objects_of(e) for e in egos]
+        near = near_mask(egos, self.boxes, self.mask, 0.0)
+        hit = np.zeros(egos.shape[:2], bool)
+        for t in np.flatnonzero(near.any(axis=1)):
+            manager = fcl.DynamicAABBTreeCollisionManager()
+            manager.registerObjects([self.object(t, k) for k in np.flatnonzero(near[t])])
+            manager.setup()
+            for c in range(len(egos)):
+                data = fcl.CollisionData()
+                manager.collide(objs[c][t], data, fcl.defaultCollisionCallback)
+                hit[c, t] = data.result.is_collision
+        return hit
 
 
 def sav_vectors(ego_xy: np.ndarray, ego_size: tuple[float, float], center_offset: float, agent_boxes: np.ndarray,
                 agent_mask: np.ndarray, theta: float = THETA) -> np.ndarray:
     """Safety Adjustment Vectors ``[P, 2]`` of an ego trajectory against agent boxes ``[P, K, 5]``."""
-    ego = ego_boxes(ego_xy, ego_size, center_offset)
-    out = np.zeros((len(ego), 2))
-    for t, box in enumerate(ego):
-        near = _near(box, agent_boxes[t], agent_mask[t], theta)
-        if len(near) == 0:
-            continue
-        ego_obj = _object(box)
-        for k in near:
-            d, n = signed_distance(ego_obj, _object(agent_boxes[t, k]))
-            if d < theta:
-                out[t] += (theta - d) * n
-    return out
+    return Obstacles(agent_boxes, agent_mask).sav(ego_boxes(ego_xy, ego_size, center_offset), theta)
 
 
 def scl(vectors: np.ndarray) -> float:
@@ -104,34 +142,3 @@ def scl(vectors: np.ndarray) -> float:
     norms = np.linalg.norm(vectors, axis=-1)
     active = norms > 0
     return float(norms[active].sum() / active.sum()) if active.any() else 0.0
-
-
-class StepObstacles:
-    """Agent boxes of one forecast, one fcl broadphase manager per step, built once per frame.
-
-    Only agents that come within ``margin`` of one of the ``egos`` boxes (bounding circles)
-    are registered: the rest cannot collide with any candidate.
-    """
-
-    def __init__(self, boxes: np.ndarray, mask: np.ndarray, egos: np.ndarray, margin: float = THETA):
-        self.managers = []
-        for t in range(boxes.shape[0]):
-            near = np.zeros(boxes.shape[1], bool)
-            for ego in egos[:, t]:
-                near[_near(ego, boxes[t], mask[t], margin)] = True
-            objects = [_object(b) for b in boxes[t][near]]
-            manager = fcl.DynamicAABBTreeCollisionManager()
-            if objects:
-                manager.registerObjects(objects)
-            manager.setup()
-            self.managers.append((manager, objects))
-
-    def collisions(self, ego: np.ndarray) -> np.ndarray:
-        """Per step: does the ego box ``ego [P, 5]`` overlap any agent box?"""
-        hit = np.zeros(len(ego), bool)
-        for t, (manager, objects) in enumerate(self.managers):
-            if objects:
-                data = fcl.CollisionData()
-                manager.collide(_object(ego[t]), data, fcl.defaultCollisionCallback)
-                hit[t] = data.result.is_collision
-        return hit
