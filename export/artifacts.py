@@ -137,7 +137,9 @@ def _closing_table(data: dict, reports: dict[str, LadderReport]) -> str:
     for precision, rep in reports.items():
         drift = ", ".join(f"{d:.1e}" for d in rep.drift_agents)
         agree = ", ".join(f"{k} {v:.1%}" for k, v in rep.agreement.items())
-        lines.append(f"{precision}: rollout drift per step (agents, m): {drift}; decisions: {agree}; "
+        fmap = rep.forecast_map
+        lines.append(f"{precision}: rollout drift per step (agents, m): {drift}; decisions: {agree}; forecast mAP "
+                     f"{100 * fmap['candidate']:.1f} (PyTorch {100 * fmap['reference']:.1f}); "
                      f"{rep.frames} frames -> {'PASS' if rep.passed else 'FAIL'}")
         lines += [f"  FAIL {f}" for f in rep.failures]
     return "\n".join(lines)

@@ -30,6 +30,28 @@ FP32_MAX_DRIFT = 1e-3  # metres at the last rollout step
 # int8 gates (task level)
 INT8_MAX_DRIFT = 0.05
 INT8_MIN_AGREEMENT = 0.99
+MAX_MAP_LOSS_POINTS = 1.0  # forecast mAP of a reduced path vs fp32, in points
+
+
+def forecast_map(results: list[RolloutResult], frames: list[Frame]) -> float:
+    """Agent forecast mAP (nuScenes-style, the evaluation harness) over every rollout horizon."""
+    from sparseworld.evaluation.detection import DetectionAccumulator
+    from sparseworld.runtime.frames import AgentSet
+    from sparseworld.runtime.predictions import unstack
+
+    horizons = results[0].forecast_agent_anchor.shape[0] if results else 0
+    acc = [DetectionAccumulator() for _ in range(horizons)]
+    for r, frame in zip(results, frames):
+        gt, a = frame.gt, frame.agents
+        for h in range(horizons):
+            if h >= len(gt.future_valid) or not gt.future_valid[h]:
+                continue
+            pred = AgentSet(r.forecast_agent_anchor[h].astype(np.float32), a.cls, a.track_id,
+                            r.future[h]["next_agent_score"][0], a.mask)
+            acc[h].add(pred, unstack(gt.future_agents, h), gt.ego_future[h, :2])
+    scores = [x.result()["mAP"] for x in acc]
+    scores = [v for v in scores if v is not None]
+    return float(np.mean(scores)) if scores else 0.0
 
 
 class RecordingRunner:
@@ -46,9 +68,9 @@ class RecordingRunner:
 
 
 def validation_sequences(cfg: ModelConfig, folders: list[Path], scenes: int, frames: int) -> list[list[Frame]]:
-    """Consecutive keyframes of the first ``scenes`` scenes (camera-like noise, seed 0)."""
+    """Consecutive keyframes of the first ``scenes`` scenes (camera-like noise, seed 0; with ground truth)."""
     files = [f for folder in folders for f in scene_files(folder)][:scenes]
-    noise, fcfg = NoiseConfig.camera_like(seed=0), cfg.frame_config(ground_truth=False)
+    noise, fcfg = NoiseConfig.camera_like(seed=0), cfg.frame_config()
     out = []
     for f in files:
         scene = load_scene(f)
@@ -74,6 +96,7 @@ class LadderReport:
     drift_agents: list[float] = field(default_factory=list)  # per rollout step, metres
     drift_map: list[float] = field(default_factory=list)
     agreement: dict[str, float] = field(default_factory=dict)  # decision -> fraction of frames/agents
+    forecast_map: dict[str, float] = field(default_factory=dict)  # "reference" / "candidate": forecast mAP (0-1)
     frames: int = 0
     failures: list[str] = field(default_factory=list)
 
@@ -91,7 +114,7 @@ class LadderReport:
     def to_dict(self) -> dict:
         return {"precision": self.precision, "frames": self.frames, "passed": self.passed,
                 "failures": self.failures, "drift_agents_m": self.drift_agents, "drift_map_m": self.drift_map,
-                "agreement": self.agreement,
+                "agreement": self.agreement, "forecast_mAP": self.forecast_map,
                 "stages": {s: self.stage_summary(s) for s in CONTRACTS},
                 "outputs": [p.__dict__ for p in self.parity]}
 
@@ -186,6 +209,12 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
     for what, d in (("agent", drift_a[-1]), ("map", drift_m[-1])):
         if d > max_drift:
             report.failures.append(f"rollout: {what} drift {d:.2e} m at step {cfg.future_steps} > {max_drift} m")
+    # task level: forecast mAP with the evaluation harness (reported always, gated for reduced paths)
+    report.forecast_map = {"reference": forecast_map(ref_results, frames), "candidate": forecast_map(got_results, frames)}
+    loss = 100 * (report.forecast_map["reference"] - report.forecast_map["candidate"])
+    if not exact and loss > MAX_MAP_LOSS_POINTS:
+        report.failures.append(f"forecast mAP {100 * report.forecast_map['candidate']:.1f} is {loss:.1f} points below "
+                               f"fp32's {100 * report.forecast_map['reference']:.1f} (> {MAX_MAP_LOSS_POINTS})")
     # rung 3 (task-level gates cover the plan decisions only; motion modes are reported)
     min_agree = 1.0 if exact else INT8_MIN_AGREEMENT
     for key, frac in report.agreement.items():
