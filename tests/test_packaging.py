@@ -61,3 +61,21 @@ def test_wheel_installs_everything_under_sparseworld(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     for pkg in ("runtime", "models", "export", "bench"):
         assert f"sparseworld/{pkg}/__init__.py" in names
+
+
+def test_cli_works_on_a_runtime_only_install():
+    """No torch, onnx, safetensors or matplotlib: --help and `data check` still work."""
+    code = BLOCK_TORCH.replace('name == "torch" or name.startswith("torch.")',
+                               'name.split(".")[0] in ("torch", "onnx", "safetensors", "matplotlib")') + f"""
+from sparseworld.cli import main
+try:
+    main(["--help"])
+except SystemExit as done:
+    assert done.code == 0
+assert main(["data", "check", {str(NUSCENES_0061.parent)!r}, "--quiet"]) == 0
+assert not any(m.split(".")[0] in ("torch", "onnx", "matplotlib") for m in sys.modules)
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("ok")
