@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import pickle
 
 import numpy as np
 import pytest
@@ -10,6 +9,7 @@ import pytest
 pytest.importorskip("libsumo")
 pytest.importorskip("sumo")
 
+from sparseworld.runtime.scenes import read_pickle  # noqa: E402
 from sparseworld.sumo import generate_scenes  # noqa: E402
 
 T = 200
@@ -32,7 +32,7 @@ def generated(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scenes(generated):
-    return [pickle.loads(p.read_bytes()) for p in generated[1]]
+    return [read_pickle(p) for p in generated[1]]  # the restricted unpickler, as for any scene
 
 
 def _plain(obj, where="scene"):
