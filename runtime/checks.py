@@ -47,8 +47,9 @@ never modified: the runtime works on a copy):
   could otherwise reach the attention (a NaN key poisons a row even when masked) and the
   track-id association of the cache.
 
-:func:`check_outputs` refuses non-finite stage outputs and plans with :class:`RuntimeFault`
-naming the stage and the output, so a returned plan is never NaN.
+:func:`check_rollout` and :func:`check_selection` refuse non-finite stage outputs, forecasts
+and plans with :class:`RuntimeFault` naming the stage and the output, so a returned plan is
+never NaN.
 """
 from __future__ import annotations
 
@@ -122,8 +123,8 @@ def check_frame(frame: Frame, cfg: ModelConfig) -> CheckedFrame:
     return CheckedFrame(out, dropped, handled, slots)
 
 
-def _real(value, field: str, lo: float | None = None, hi: float | None = None) -> float:
-    """A finite real scalar (python or numpy; not bool), optionally with |value| bounds."""
+def _real(value, field: str, hi: float | None = None) -> float:
+    """A finite real scalar (python or numpy; not bool), optionally with ``|value| <= hi``."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise FrameError(field, f"is {type(value).__name__}, expected a real number")
     v = float(value)
@@ -176,8 +177,9 @@ def _check_agents(a: AgentSet, cfg: ModelConfig) -> AgentSet:
         _first(occ & (np.abs(anchors[:, j]) > MAX_POSITION), f"agents.anchors.{AGENT_ANCHOR_FIELDS[j]}",
                anchors[:, j], f"outside [-{MAX_POSITION:g}, {MAX_POSITION:g}] m of the ego")
     for j in _LOG_SIZE:
-        _first(occ & ((anchors[:, j] < _LOG_MIN) | (anchors[:, j] > _LOG_MAX)), f"agents.anchors.{AGENT_ANCHOR_FIELDS[j]}",
-               anchors[:, j], f"log size outside [ln {MIN_SIZE:g}, ln {MAX_SIZE:g}] (box sides must lie in "
+        outside = (anchors[:, j] < _LOG_MIN) | (anchors[:, j] > _LOG_MAX)
+        _first(occ & outside, f"agents.anchors.{AGENT_ANCHOR_FIELDS[j]}", anchors[:, j],
+               f"log size outside [ln {MIN_SIZE:g}, ln {MAX_SIZE:g}] (box sides must lie in "
                f"[{MIN_SIZE:g}, {MAX_SIZE:g}] m; zero or negative sizes have no log)")
     norm = np.hypot(anchors[:, _F["sin_yaw"]].astype(np.float64), anchors[:, _F["cos_yaw"]].astype(np.float64))
     _first(occ & (np.abs(norm - 1.0) > SINCOS_TOLERANCE), "agents.anchors.sin_yaw,cos_yaw",
@@ -273,7 +275,8 @@ def _fit(s, capacity: int, name: str, handled: dict[str, int]):
     free = ~occ
     vals = {k: v for k, v in vars(s).items() if isinstance(v, np.ndarray)}
     geometry = vals.pop("anchors", None) if "anchors" in vals else vals.pop("points")
-    stale = (geometry.reshape(len(occ), -1) != 0).any(axis=1) | (vals["cls"] != 0) | (vals["score"] != 0)
+    flat = geometry.reshape(len(occ), int(np.prod(geometry.shape[1:])))  # explicit width: S may be 0
+    stale = (flat != 0).any(axis=1) | (vals["cls"] != 0) | (vals["score"] != 0)
     if "track_id" in vals:
         stale |= vals["track_id"] != -1
     n_stale = int((free & stale).sum())
@@ -304,8 +307,11 @@ def _fit(s, capacity: int, name: str, handled: dict[str, int]):
 # --------------------------------------------------------------------------------------
 # what the stages and the selection hand back
 
-_STAGE_OF_OUTPUT = {name: stage for stage, c in CONTRACTS.items() for name in c.output_names}
-_STAGE_OF_OUTPUT["features"] = "future_planner"  # the rollout's per-step feature stack (from FMP outputs)
+def _rollout_stage(name: str) -> str:
+    """The stage of an output in a rollout step (dreamer outputs merged with FMP outputs; FMP's win)."""
+    if name == "features" or name in CONTRACTS["future_planner"].output_names:
+        return "future_planner"  # "features": the step's feature stack, from FMP outputs
+    return "dreamer_step" if name in CONTRACTS["dreamer_step"].output_names else "rollout"
 
 
 def _finite(stage: str, name: str, value) -> None:
@@ -316,19 +322,26 @@ def _finite(stage: str, name: str, value) -> None:
                            f"{tuple(int(i) for i in np.argwhere(bad)[0])}")
 
 
-def check_outputs(rollout, selection) -> None:
-    """Refuse non-finite stage outputs, forecasts or plans (``RuntimeFault`` naming stage and output)."""
+def check_rollout(rollout) -> None:
+    """Refuse non-finite stage outputs or forecasts (``RuntimeFault`` naming the stage and the output).
+
+    Run before the trajectory selection, so that fcl never sees a non-finite box.
+    """
     for name, v in rollout.base.items():
         _finite("baseline_head", name, v)
     for j, step in enumerate(rollout.future):
         for name, v in step.items():
-            _finite(f"{_STAGE_OF_OUTPUT.get(name, 'rollout')} (rollout step {j + 1})", name, v)
+            _finite(f"{_rollout_stage(name)} (rollout step {j + 1})", name, v)
     for name, v in rollout.refined_motion.items():
         _finite("motion_refiner", name, v)
     for name, v in rollout.refined_plan.items():
         _finite("planning_refiner", name, v)
     for name in ("future_pose", "forecast_agent_anchor", "forecast_map_points"):
         _finite("rollout", name, getattr(rollout, name))
+
+
+def check_selection(selection) -> None:
+    """Refuse a non-finite candidate, adjustment or selected plan (``RuntimeFault``)."""
     for cand in selection.candidates.values():
         _finite("selection", f"candidates.{cand.name}.trajectory", cand.trajectory)
         _finite("selection", f"candidates.{cand.name}.sav", cand.sav)

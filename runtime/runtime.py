@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import check_frame, check_outputs
+from .checks import check_frame, check_rollout, check_selection
 from .config import ModelConfig
 from .errors import ConcurrentUseError, FrameError, RuntimeFault
 from .fastpath import TopKRunner
@@ -131,6 +131,7 @@ class Runtime:
         frame = checked.frame
         try:
             r = self.pipeline.step(frame)
+            check_rollout(r)
             t_ats = time.perf_counter()
             a = frame.agents
             motions = {"base": r.base, "refined": r.refined_motion}
@@ -141,7 +142,7 @@ class Runtime:
             selection = select_trajectory(candidates, forecasts, (float(frame.ego.size[0]), float(frame.ego.size[1])),
                                           frame.ego.center_offset)
             t_sel = time.perf_counter()
-            check_outputs(r, selection)
+            check_selection(selection)
         except FrameError:
             raise  # a timestamp that does not increase: refused before the cache changed
         except RuntimeFault as exc:
