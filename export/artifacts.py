@@ -138,6 +138,8 @@ def _closing_table(data: dict, reports: dict[str, LadderReport]) -> str:
         drift = ", ".join(f"{d:.1e}" for d in rep.drift_agents)
         agree = ", ".join(f"{k} {v:.1%}" for k, v in rep.agreement.items())
         fmap = rep.forecast_map
+        ties = sum(rep.near_ties.values())
+        agree += f" ({ties} near-tie plan choices not gated)" if ties else ""
         lines.append(f"{precision}: rollout drift per step (agents, m): {drift}; decisions: {agree}; forecast mAP "
                      f"{100 * fmap['candidate']:.1f} (PyTorch {100 * fmap['reference']:.1f}); "
                      f"{rep.frames} frames -> {'PASS' if rep.passed else 'FAIL'}")

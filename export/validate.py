@@ -8,6 +8,11 @@
    forecast agent centres and map points per rollout step, in metres.
 3. **Decisions**: the selected motion mode of every agent (baseline and refined) and the
    selected ego plan mode (base and refined) agree frame by frame.
+
+fp32 is gated exactly on all three. Reduced paths (int8, the top-K fast path) are gated at
+task level: rollout drift, plan-mode agreement on the frames where the reference's choice
+is decisive (its best mode leads the runner-up by at least ``DECISIVE_MARGIN`` of
+probability; near ties are counted and reported, not gated), and forecast mAP.
 """
 from __future__ import annotations
 
@@ -31,6 +36,7 @@ FP32_MAX_DRIFT = 1e-3  # metres at the last rollout step
 INT8_MAX_DRIFT = 0.05
 INT8_MIN_AGREEMENT = 0.99
 MAX_MAP_LOSS_POINTS = 1.0  # forecast mAP of a reduced path vs fp32, in points
+DECISIVE_MARGIN = 0.01  # task level: plan choices the reference makes by less probability are near ties
 
 
 def forecast_map(results: list[RolloutResult], frames: list[Frame]) -> float:
@@ -97,6 +103,7 @@ class LadderReport:
     drift_map: list[float] = field(default_factory=list)
     agreement: dict[str, float] = field(default_factory=dict)  # decision -> fraction of frames/agents
     forecast_map: dict[str, float] = field(default_factory=dict)  # "reference" / "candidate": forecast mAP (0-1)
+    near_ties: dict[str, int] = field(default_factory=dict)  # task level: frames whose plan choice was a near tie
     frames: int = 0
     failures: list[str] = field(default_factory=list)
 
@@ -114,7 +121,7 @@ class LadderReport:
     def to_dict(self) -> dict:
         return {"precision": self.precision, "frames": self.frames, "passed": self.passed,
                 "failures": self.failures, "drift_agents_m": self.drift_agents, "drift_map_m": self.drift_map,
-                "agreement": self.agreement, "forecast_mAP": self.forecast_map,
+                "agreement": self.agreement, "forecast_mAP": self.forecast_map, "plan_near_ties": self.near_ties,
                 "stages": {s: self.stage_summary(s) for s in CONTRACTS},
                 "outputs": [p.__dict__ for p in self.parity]}
 
@@ -172,17 +179,26 @@ def _selected_plan_mode(outputs: dict, command: int) -> int:
     return int(np.argmax(outputs["plan_score"][0, command]))
 
 
+def _plan_agrees(ref: dict, got: dict, command: int, margin: float) -> bool | None:
+    """Same selected plan mode; None (not counted) where the reference itself picks its mode by less
+    than ``margin`` of probability over the runner-up (a near tie no backend can be held to)."""
+    scores = np.sort(ref["plan_score"][0, command])
+    if margin > 0 and scores[-1] - scores[-2] < margin:
+        return None
+    return _selected_plan_mode(ref, command) == _selected_plan_mode(got, command)
+
+
 def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner, sequences: list[list[Frame]],
                precision: str = "fp32") -> LadderReport:
     """All three rungs; failures are collected (not raised) so the report shows every one."""
     report = LadderReport(precision)
+    exact = precision == "fp32"  # reduced precision and the fast path are gated at task level
     recorder = RecordingRunner(reference)
     ref_results = _run_sequences(cfg, recorder, sequences)
     got_results = _run_sequences(cfg, candidate, sequences)
     frames = [f for seq in sequences for f in seq]
     report.frames = len(frames)
     # rung 1
-    exact = precision == "fp32"  # reduced precision and the fast path are gated at task level
     report.parity = stage_parity(recorder.calls, candidate, gate=exact)
     report.failures += [f"{p.stage}.{p.output}: max abs {p.max_abs:.2e}, cosine {p.cosine:.7f}"
                         for p in report.parity if not p.passed]
@@ -190,6 +206,7 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
     drift_a = np.zeros(cfg.future_steps)
     drift_m = np.zeros(cfg.future_steps)
     agree = {"base motion mode": [], "refined motion mode": [], "base plan mode": [], "refined plan mode": []}
+    ties = {"base plan mode": 0, "refined plan mode": 0}
     for frame, ref, got in zip(frames, ref_results, got_results):
         am, mm = frame.agents.mask, frame.map.mask
         da = np.linalg.norm(ref.forecast_agent_anchor[:, am, :2] - got.forecast_agent_anchor[:, am, :2], axis=-1)
@@ -200,11 +217,17 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
                           ("refined motion mode", ref.refined_motion, got.refined_motion)):
             agree[key] += list(r["motion_score"][0, am].argmax(-1) == g["motion_score"][0, am].argmax(-1))
         cmd = frame.ego.command
-        agree["base plan mode"].append(_selected_plan_mode(ref.base, cmd) == _selected_plan_mode(got.base, cmd))
-        agree["refined plan mode"].append(_selected_plan_mode(ref.refined_plan, cmd)
-                                          == _selected_plan_mode(got.refined_plan, cmd))
+        margin = 0.0 if exact else DECISIVE_MARGIN
+        for key, r, g in (("base plan mode", ref.base, got.base), ("refined plan mode", ref.refined_plan,
+                                                                  got.refined_plan)):
+            same = _plan_agrees(r, g, cmd, margin)
+            if same is None:
+                ties[key] += 1
+            else:
+                agree[key].append(same)
     report.drift_agents, report.drift_map = drift_a.tolist(), drift_m.tolist()
     report.agreement = {k: float(np.mean(v)) if v else 1.0 for k, v in agree.items()}
+    report.near_ties = ties
     max_drift = FP32_MAX_DRIFT if exact else INT8_MAX_DRIFT
     for what, d in (("agent", drift_a[-1]), ("map", drift_m[-1])):
         if d > max_drift:
