@@ -33,6 +33,7 @@ from .geometry import to_parent
 from .manifest import Manifest, load_manifest
 from .predictions import EgoPlan, MotionForecast, Prediction, plan_from
 from .rollout import Pipeline, RolloutResult, StageRunner, plan_trajectory
+from .safety import BoxPool
 from .selection import Selection, forecast_boxes, select_trajectory
 from .sessions import OrtRunner
 from .spec import FORECAST_STEPS
@@ -96,6 +97,7 @@ class Runtime:
         self.manifest = manifest
         self.pipeline = Pipeline(cfg, runner)
         self._busy = threading.Lock()
+        self._boxes = BoxPool()  # fcl objects of the trajectory selection, reused every frame
         self._fault_reset: str | None = None  # why the cache was reset after a failed step (reported once)
 
     @classmethod
@@ -140,7 +142,7 @@ class Runtime:
             candidates = {"base": plan_trajectory(r.base["action"][0], cfg), "future": future_trajectory(r, cfg),
                           "refined": plan_trajectory(r.refined_plan["action"][0], cfg)}
             selection = select_trajectory(candidates, forecasts, (float(frame.ego.size[0]), float(frame.ego.size[1])),
-                                          frame.ego.center_offset)
+                                          frame.ego.center_offset, pool=self._boxes)
             t_sel = time.perf_counter()
             check_selection(selection)
         except FrameError:

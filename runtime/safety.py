@@ -51,8 +51,41 @@ def _transform(box: np.ndarray) -> fcl.Transform:
     return fcl.Transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.array([box[0], box[1], 0.0]))
 
 
-def _object(box: np.ndarray) -> fcl.CollisionObject:
+def box_object(box: np.ndarray) -> fcl.CollisionObject:
+    """A new fcl object for one box row ``(x, y, yaw, length, width)``."""
     return fcl.CollisionObject(fcl.Box(box[3], box[4], _PRISM_HEIGHT), _transform(box))
+
+
+class BoxPool:
+    """fcl box objects reused from frame to frame.
+
+    python-fcl 0.7 leaks 32 bytes for every CollisionObject it frees (its destructor calls
+    free() instead of delete), about 50 objects a frame here; a runtime therefore keeps its
+    objects and resizes and moves them. ``reset()`` at the start of a frame makes all of them
+    available again (objects handed out before must not be used after that).
+    """
+
+    def __init__(self):
+        self._items: list[tuple[fcl.Box, fcl.CollisionObject]] = []
+        self._used = 0
+
+    def reset(self) -> None:
+        self._used = 0
+
+    def get(self, box: np.ndarray) -> fcl.CollisionObject:
+        if self._used == len(self._items):
+            geom = fcl.Box(1.0, 1.0, _PRISM_HEIGHT)
+            self._items.append((geom, fcl.CollisionObject(geom, fcl.Transform())))
+        geom, obj = self._items[self._used]
+        self._used += 1
+        geom.side = (float(box[3]), float(box[4]), _PRISM_HEIGHT)
+        geom.computeLocalAABB()
+        obj.setTransform(_transform(box))
+        return obj
+
+
+def _make(pool: BoxPool | None):
+    return pool.get if pool is not None else box_object
 
 
 _DISTANCE = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
@@ -74,9 +107,10 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> tup
     return float(d), (push / norm if norm > 1e-12 else np.array([1.0, 0.0]))
 
 
-def ego_objects_of(ego: np.ndarray) -> list:
+def ego_objects_of(ego: np.ndarray, pool: BoxPool | None = None) -> list:
     """fcl objects of ego boxes ``[P, 5]``."""
-    return [_object(b) for b in ego]
+    make = _make(pool)
+    return [make(b) for b in ego]
 
 
 def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
@@ -90,16 +124,18 @@ def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: flo
 
 
 class Obstacles:
-    """Agent boxes ``[P, K, 5]`` of one forecast; their fcl objects are made once, when first needed."""
+    """Agent boxes ``[P, K, 5]`` of one forecast; their fcl objects are made once, when first needed
+    (from ``pool`` if given)."""
 
-    def __init__(self, boxes: np.ndarray, mask: np.ndarray):
+    def __init__(self, boxes: np.ndarray, mask: np.ndarray, pool: BoxPool | None = None):
         self.boxes, self.mask = np.asarray(boxes, np.float64), np.asarray(mask, bool)
         self._objects: dict[tuple[int, int], fcl.CollisionObject] = {}
+        self._make = _make(pool)
 
     def object(self, t: int, k: int) -> fcl.CollisionObject:
         obj = self._objects.get((t, k))
         if obj is None:
-            obj = self._objects[(t, k)] = _object(self.boxes[t, k])
+            obj = self._objects[(t, k)] = self._make(self.boxes[t, k])
         return obj
 
     def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: list | None = None) -> np.ndarray:

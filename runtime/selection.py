@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .safety import THETA, Obstacles, ego_boxes, ego_objects_of, scl, trajectory_headings
+from .safety import THETA, BoxPool, Obstacles, ego_boxes, ego_objects_of, scl, trajectory_headings
 
 CANDIDATES = ("base", "future", "refined")
 TIE_ORDER = ("refined", "base", "future")
@@ -64,13 +64,18 @@ def forecast_boxes(motion: np.ndarray, motion_score: np.ndarray, anchors: np.nda
 
 
 def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[np.ndarray, np.ndarray]],
-                      ego_size: tuple[float, float], center_offset: float, theta: float = THETA) -> Selection:
-    """Run ATS over ``candidates`` (name -> [P, 2]) against ``forecasts`` [(boxes, mask), ...]."""
+                      ego_size: tuple[float, float], center_offset: float, theta: float = THETA,
+                      pool: BoxPool | None = None) -> Selection:
+    """Run ATS over ``candidates`` (name -> [P, 2]) against ``forecasts`` [(boxes, mask), ...].
+
+    ``pool``: fcl objects to reuse (a runtime passes its own; it is reset here)."""
+    if pool is not None:
+        pool.reset()
     names = list(CANDIDATES)
     trajs = np.stack([np.asarray(candidates[n], dtype=np.float64) for n in names])  # [3, P, 2]
     egos = np.stack([ego_boxes(t, ego_size, center_offset) for t in trajs])  # [3, P, 5]
-    objects = [ego_objects_of(e) for e in egos]
-    obstacles = [Obstacles(b, m) for b, m in forecasts]
+    objects = [ego_objects_of(e, pool) for e in egos]
+    obstacles = [Obstacles(b, m, pool) for b, m in forecasts]
     steps = np.zeros(egos.shape[:2], bool)
     for obs in obstacles:
         steps |= obs.collisions(egos, objects)
@@ -79,11 +84,12 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
         worst = max((obs.sav(egos[i], theta, objects[i]) for obs in obstacles), key=scl)
         reports[name] = CandidateReport(name, trajs[i], bool(steps[i].any()), steps[i], scl(worst), worst)
     free = [n for n in TIE_ORDER if not reports[n].collides]
-    pool = free or list(TIE_ORDER)
-    selected = min(pool, key=lambda n: (reports[n].scl, TIE_ORDER.index(n)))
+    eligible = free or list(TIE_ORDER)
+    selected = min(eligible, key=lambda n: (reports[n].scl, TIE_ORDER.index(n)))
     adjusted = reports[selected].trajectory + reports[selected].sav
     adjusted_ego = ego_boxes(adjusted, ego_size, center_offset)
+    adjusted_objects = [ego_objects_of(adjusted_ego, pool)]
     after = np.zeros(len(adjusted), bool)
     for obs in obstacles:
-        after |= obs.collisions(adjusted_ego)[0]
+        after |= obs.collisions(adjusted_ego, adjusted_objects)[0]
     return Selection(reports, selected, adjusted, all_collide=not free, adjusted_collides=bool(after.any()))

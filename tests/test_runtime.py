@@ -14,7 +14,7 @@ from sparseworld.runtime.frames import build_frame, keyframe_steps
 from sparseworld.runtime.geometry import invert_pose, to_local, transform_anchors
 from sparseworld.runtime.imq import InstanceMemoryQueue
 from sparseworld.runtime.noise import NoiseConfig
-from sparseworld.runtime.safety import THETA, ego_boxes, sav_vectors, signed_distance, _object
+from sparseworld.runtime.safety import THETA, ego_boxes, sav_vectors, box_object, signed_distance
 from sparseworld.runtime.selection import select_trajectory
 
 CFG = get_config("tiny")
@@ -122,7 +122,7 @@ def test_adjustment_moves_the_ego_at_least_theta_from_the_box():
     adjusted = ego_boxes(traj, (4.08, 1.85), 0.0)
     adjusted[:, :2] += v  # the adjustment translates the ego box
     for t in np.flatnonzero(np.linalg.norm(v, axis=1) > 0):
-        d, _ = signed_distance(_object(adjusted[t]), _object(boxes[t, 0]))
+        d, _ = signed_distance(box_object(adjusted[t]), box_object(boxes[t, 0]))
         assert d >= THETA - 1e-6
 
 
@@ -253,3 +253,23 @@ def test_fast_path_carries_left_out_slots_by_gia(tiny_artifacts):
     expected = transform_anchors(anchor, invert_pose(feeds["ego_motion"][0].astype(np.float64)))
     np.testing.assert_allclose(out["next_agent_anchor"][0, left_out], expected, atol=1e-5)
     np.testing.assert_array_equal(out["next_agent_feature"][0, left_out], feeds["agent_feature"][0, left_out])
+
+
+def test_fcl_objects_are_reused_from_frame_to_frame():
+    from sparseworld.runtime.safety import BoxPool
+
+    base = _straight(4.0)
+    cands = {"base": base, "future": base + [0.0, 2.0], "refined": base + [0.0, 4.0]}
+    forecasts = [_parked(8.0), _parked(8.0, 2.0)]
+    pool = BoxPool()
+    first = select_trajectory(cands, forecasts, (4.08, 1.85), 0.0, pool=pool)
+    size = len(pool._items)
+    for _ in range(3):
+        again = select_trajectory(cands, forecasts, (4.08, 1.85), 0.0, pool=pool)
+    assert len(pool._items) == size  # no new fcl objects after the first frame
+    plain = select_trajectory(cands, forecasts, (4.08, 1.85), 0.0)
+    for sel in (again, plain):
+        assert sel.selected == first.selected
+        for n in cands:
+            assert sel.candidates[n].collides == first.candidates[n].collides
+            np.testing.assert_allclose(sel.candidates[n].sav, first.candidates[n].sav, atol=1e-9)

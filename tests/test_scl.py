@@ -52,7 +52,7 @@ def test_signed_distances_and_directions_agree_with_fcl():
             for b in boxes[t]:
                 a = T.box_corners(_t(b[:2]), _t(b[2]), _t(b[3]), _t(b[4]))
                 d_t, n_t = T.signed_distance(e, a)
-                d_f, n_f = S.signed_distance(S._object(ego[t]), S._object(b))
+                d_f, n_f = S.signed_distance(S.box_object(ego[t]), S.box_object(b))
                 assert d_t.item() == pytest.approx(d_f, abs=1e-4)
                 if abs(d_f) > 1e-3:
                     np.testing.assert_allclose(n_t.numpy(), n_f, atol=1e-4)
