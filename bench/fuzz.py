@@ -67,26 +67,6 @@ from sparseworld.runtime.spec import AGENT_ANCHOR_FIELDS
 
 # Faults that files outside the reliability work do not yet turn into typed errors.
 KNOWN_GAPS = {
-    "scene.duplicate_track_id": ("runtime/scenes.py parse_scene",
-                                 "track ids are folded with str(), so ids 7 and '7' merge silently (one track lost)",
-                                 "refuse when len({str(k) for k in tracks}) != len(tracks)"),
-    "scene.complex_values": ("runtime/scenes.py _Checker.array",
-                             "complex arrays are cast to float64, discarding the imaginary part (ComplexWarning only)",
-                             "refuse np.iscomplexobj(value) with SceneError(field, 'complex values')"),
-    "scene.sample_rate_vs_ts": ("runtime/scenes.py _parse_time",
-                                "metadata.sample_rate is not checked against the spacing of metadata.ts, and "
-                                "keyframe_stride trusts sample_rate: keyframes land at the wrong times",
-                                "refuse when |median(diff(ts)) - sample_rate| > 1e-3 s"),
-    "scene.scalar_types": ("runtime/scenes.py _parse_time",
-                           "a non-numeric 'length' or 'metadata.sample_rate' raises ValueError/TypeError from "
-                           "int()/float()",
-                           "convert inside try and raise SceneError('length' / 'metadata.sample_rate', ...)"),
-    "scene.metadata_types": ("runtime/scenes.py parse_scene",
-                             "an ego track 'metadata' that is not a dict raises AttributeError (.get)",
-                             "treat a non-dict metadata as a SceneError (or as empty)"),
-    "builder.step_type": ("runtime/frames.py build_frame",
-                          "a float or bool step indexes arrays unchecked (IndexError / ValueError)",
-                          "refuse a step that is not an integer (numbers.Integral, not bool) with FrameError('step')"),
     "builder.frame_config": ("runtime/frames.py FrameConfig",
                              "no validation: negative slot counts, map_points < 2, a NaN keyframe_dt raise numpy "
                              "errors",
@@ -315,7 +295,7 @@ def _loader_case(name: str, raw: dict, rng, marker: Path) -> tuple[dict | bytes,
     if name == "complex_values":
         key = _state_keys(tr)[int(rng.integers(len(_state_keys(tr))))]
         st[key] = np.asarray(st[key], dtype=float) + 1j
-        return raw, Expect(errors=(f"{where}.state.{key}",), gap="scene.complex_values")
+        return raw, Expect(errors=(f"{where}.state.{key}",))
     if name == "valid_not_binary":
         v = np.asarray(st["valid"], np.float64).copy()
         v.reshape(-1)[int(rng.integers(T))] = [2.0, 0.5, np.nan, -1.0][int(rng.integers(4))]
@@ -382,13 +362,13 @@ def _loader_case(name: str, raw: dict, rng, marker: Path) -> tuple[dict | bytes,
     if name == "sample_rate_vs_ts":
         spacing = float(np.median(np.diff(raw["metadata"]["ts"])))
         raw["metadata"]["sample_rate"] = spacing * float(rng.choice([2.5, 5.0, 0.5]))
-        return raw, Expect(errors=("metadata.sample_rate",), gap="scene.sample_rate_vs_ts")
+        return raw, Expect(errors=("metadata.sample_rate",))
     if name == "scalar_types":
         if rng.random() < 0.5:
             raw["length"] = ["abc", [1, 2], {"T": 1}][int(rng.integers(3))]
-            return raw, Expect(errors=("length",), gap="scene.scalar_types")
+            return raw, Expect(errors=("length",))
         raw["metadata"]["sample_rate"] = ["abc", [0.1], {"dt": 0.1}][int(rng.integers(3))]
-        return raw, Expect(errors=("metadata.sample_rate",), gap="scene.scalar_types")
+        return raw, Expect(errors=("metadata.sample_rate",))
     if name == "missing_key":
         if rng.random() < 0.4:
             key = ("metadata", "tracks", "map_features")[int(rng.integers(3))]
@@ -414,7 +394,7 @@ def _loader_case(name: str, raw: dict, rng, marker: Path) -> tuple[dict | bytes,
     if name == "ego_metadata_type":
         ego = raw["tracks"][next(k for k in raw["tracks"] if str(k) == sdc)]
         ego["metadata"] = ["x", 1, ("a",)][int(rng.integers(3))]
-        return raw, Expect(errors=(f"tracks['{sdc}'].metadata",), gap="scene.metadata_types")
+        return raw, Expect(errors=(f"tracks['{sdc}'].metadata",))
     if name == "type_unknown":
         tr["type"] = ["SPACESHIP", 7, None][int(rng.integers(3))]
         return raw, Expect(errors=(f"{where}.type",))
@@ -470,7 +450,7 @@ def _loader_case(name: str, raw: dict, rng, marker: Path) -> tuple[dict | bytes,
             raise _Skip
         raw["tracks"]["7"] = raw["tracks"].pop(others[0])
         raw["tracks"][7] = copy.deepcopy(raw["tracks"]["7"])
-        return raw, Expect(errors=("tracks",), gap="scene.duplicate_track_id")
+        return raw, Expect(errors=("tracks",))
     if name == "many_agents":
         proto = raw["tracks"][next(k for k in raw["tracks"] if str(k) == sdc)]
         for i in range(1000):
@@ -576,7 +556,7 @@ def _builder_args(scene: Scene, rng, runtime_cfg) -> tuple[str, object, FrameCon
         return "step_bad", options[int(rng.integers(len(options)))], frame_cfg, noise, Expect(errors=("step",))
     if r < 0.86:
         return ("step_type", [float(good), np.float64(good), True, str(good), None][int(rng.integers(5))], frame_cfg,
-                noise, Expect(errors=("step",), gap="builder.step_type"))
+                noise, Expect(errors=("step",)))
     if r < 0.93:
         kind = int(rng.integers(5))
         fc = [FrameConfig(num_agent_slots=-int(rng.integers(1, 10))), FrameConfig(map_points=int(rng.integers(-2, 2))),

@@ -11,6 +11,7 @@ counted in ``AgentSet.dropped`` / ``MapSet.dropped``.
 """
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -147,6 +148,8 @@ def keyframe_steps(scene: Scene, cfg: FrameConfig = FrameConfig(), offset: int =
 def build_frame(scene: Scene, step: int, cfg: FrameConfig = FrameConfig(),
                 noise: NoiseConfig = NoiseConfig()) -> Frame:
     """The observation at source step ``step`` (ego frame), with ground truth if configured."""
+    if isinstance(step, bool) or not isinstance(step, numbers.Integral):
+        raise FrameError("step", f"scene {scene.scene_id}: must be an integer, got {type(step).__name__} {step!r}")
     if not 0 <= step < scene.num_steps:
         raise FrameError("step", f"scene {scene.scene_id}: step {step} outside [0, {scene.num_steps - 1}]")
     if not scene.valid[scene.sdc_index, step]:

@@ -169,6 +169,8 @@ class _Checker:
         return SceneError(self.label, field, fault)
 
     def array(self, value: Any, field: str, dtype=np.float64) -> np.ndarray:
+        if np.iscomplexobj(value):
+            raise self.fail(field, "complex values (expected real numbers)")
         try:
             arr = np.asarray(value, dtype=dtype)
         except (TypeError, ValueError) as exc:
@@ -213,6 +215,8 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
         raise ck.fail("metadata.sdc_id", "missing: the ego (sdc) track must be named")
     sdc_id = str(sdc_id)
     tracks = {str(k): v for k, v in raw["tracks"].items()}
+    if len(tracks) != len(raw["tracks"]):
+        raise ck.fail("tracks", "track ids collide when read as strings (e.g. 7 and '7')")
     if sdc_id not in tracks:
         raise ck.fail("metadata.sdc_id", f"ego track '{sdc_id}' is not among the tracks")
 
@@ -247,6 +251,8 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
                         f"< width {np.median(ego_size[:, 1]):.2f} m): swapped back")
 
     ego_meta = tracks[sdc_id].get("metadata", {}) or {}
+    if not isinstance(ego_meta, dict):
+        raise ck.fail(f"tracks['{sdc_id}'].metadata", f"is {type(ego_meta).__name__}, expected dict")
     dataset = str(meta.get("dataset", "unknown"))
     rear_axle = "rear axle" in str(ego_meta.get("position_reference", "")) or dataset == "nuscenes"
     map_category, map_points, map_offsets, ignored = _parse_map(raw["map_features"], ck)
@@ -260,18 +266,28 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
     )
 
 
+def _number(value: Any, field: str, ck: _Checker, kind=float):
+    """``kind(value)`` for a scalar field, or a SceneError naming it."""
+    if value is None:
+        return None
+    try:
+        return kind(value)
+    except (TypeError, ValueError) as exc:
+        raise ck.fail(field, f"not a number ({type(value).__name__}: {value!r})") from exc
+
+
 def _parse_time(raw: dict, meta: dict, ck: _Checker) -> tuple[np.ndarray, float]:
-    T = raw.get("length")
+    T = _number(raw.get("length"), "length", ck, int)
     if "ts" in meta:
         ts = ck.array(meta["ts"], "metadata.ts")
         if ts.ndim != 1:
             raise ck.fail("metadata.ts", f"shape {ts.shape}, expected [T]")
     elif "sample_rate" in meta and T is not None:
-        ts = np.arange(int(T)) * float(meta["sample_rate"])
+        ts = np.arange(T) * _number(meta["sample_rate"], "metadata.sample_rate", ck)
         ck.notes.append("metadata.ts missing: derived from sample_rate")
     else:
         raise ck.fail("metadata.ts", "missing (and no sample_rate and length to derive it)")
-    if T is not None and int(T) != ts.shape[0]:
+    if T is not None and T != ts.shape[0]:
         raise ck.fail("length", f"is {T} but metadata.ts has {ts.shape[0]} steps")
     if ts.shape[0] < 1:
         raise ck.fail("metadata.ts", "has no steps")
@@ -280,10 +296,13 @@ def _parse_time(raw: dict, meta: dict, ck: _Checker) -> tuple[np.ndarray, float]
     if ts.shape[0] > 1 and (np.diff(ts) <= 0).any():
         t = int(np.argmax(np.diff(ts) <= 0))
         raise ck.fail("metadata.ts", f"not strictly increasing at step {t + 1} ({ts[t]} -> {ts[t + 1]})")
-    rate = meta.get("sample_rate")
-    rate = float(rate) if rate is not None else (float(np.median(np.diff(ts))) if ts.shape[0] > 1 else 0.1)
+    rate = _number(meta.get("sample_rate"), "metadata.sample_rate", ck)
+    spacing = float(np.median(np.diff(ts))) if ts.shape[0] > 1 else None
+    rate = rate if rate is not None else (spacing or 0.1)
     if not rate > 0:
         raise ck.fail("metadata.sample_rate", f"must be positive, got {rate}")
+    if spacing is not None and abs(spacing - rate) > 1e-3:
+        raise ck.fail("metadata.sample_rate", f"{rate} s disagrees with the spacing of metadata.ts ({spacing:.4f} s)")
     return ts - ts[0], rate
 
 
