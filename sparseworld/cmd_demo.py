@@ -29,25 +29,27 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def cached_artifacts(checkpoint: Path, log=lambda s: print(s, file=sys.stderr)) -> Path:
-    """Export ``checkpoint`` into the cache unless an export of the same file and version is there."""
+def cached_artifacts(checkpoint: Path | None, log=lambda s: print(s, file=sys.stderr)) -> Path:
+    """Export ``checkpoint`` (None: the small config with seeded random weights) into the cache,
+    unless an export of the same weights and package version is there."""
     from sparseworld.runtime.errors import SparseWorldError
     from sparseworld.runtime.manifest import MANIFEST, load_manifest, sha256_file
 
-    digest = sha256_file(checkpoint)
-    folder = cache_dir() / f"artifacts-{digest[:16]}"
+    digest = sha256_file(checkpoint) if checkpoint else None
+    folder = cache_dir() / (f"artifacts-{digest[:16]}" if digest else "artifacts-small-random-init-0")
     try:
         m = load_manifest(folder)
-        if m.data["weights"].get("sha256") == digest and m.data["versions"].get("sparseworld") == __version__:
+        same = m.data["weights"].get("sha256") == digest if digest else m.data["weights"].get("random_init") == 0
+        if same and m.data["versions"].get("sparseworld") == __version__:
             log(f"reusing the export in {folder}")
             return folder
     except (SparseWorldError, KeyError, json.JSONDecodeError):
         pass
-    from sparseworld.export.artifacts import export_artifacts
     from sparseworld.cmd_export import load_stages
+    from sparseworld.export.artifacts import export_artifacts
 
-    log(f"exporting {checkpoint} into {folder} (once; later runs reuse it)")
-    cfg, stages, weights = load_stages(checkpoint, False, None, 0)
+    log(f"exporting {checkpoint or 'the small config (random weights)'} into {folder} (once; later runs reuse it)")
+    cfg, stages, weights = load_stages(checkpoint, checkpoint is None, "small", 0)
     result = export_artifacts(cfg, stages, folder, [shipped_scenes() / "nuscenes-mini"], weights, log=log)
     print(result.table, file=sys.stderr)
     if not result.passed or not (folder / MANIFEST).exists():
@@ -62,8 +64,9 @@ def run(args: argparse.Namespace) -> int:
 
     checkpoint = shipped_checkpoint("small")
     if not checkpoint.is_file():
-        print(f"sparseworld demo: the shipped checkpoint {checkpoint} is missing from this checkout", file=sys.stderr)
-        return 1
+        print(f"sparseworld demo: WARNING: no shipped checkpoint at {checkpoint}; running the small config with "
+              "seeded random weights (the pipeline is real, its decisions are not trained)", file=sys.stderr)
+        checkpoint = None
     runtime = Runtime.from_artifacts(cached_artifacts(checkpoint))
     scenes = args.scenes or [shipped_scenes() / "nuscenes-mini"]
     print_summary(stream(runtime, scenes, args.out, args.every, NoiseConfig.camera_like(0)))
