@@ -52,6 +52,7 @@ import traceback
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field, fields, is_dataclass
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -66,16 +67,7 @@ from sparseworld.runtime.scenes import Scene, load_scene, parse_scene, read_pick
 from sparseworld.runtime.spec import AGENT_ANCHOR_FIELDS
 
 # Faults that files outside the reliability work do not yet turn into typed errors.
-KNOWN_GAPS = {
-    "builder.frame_config": ("runtime/frames.py FrameConfig",
-                             "no validation: negative slot counts, map_points < 2, a NaN keyframe_dt raise numpy "
-                             "errors",
-                             "a __post_init__ that raises FrameError naming the field"),
-    "builder.noise_config": ("runtime/noise.py NoiseConfig",
-                             "no validation: a negative or NaN rate raises numpy's ValueError (NaN sigmas give NaN "
-                             "anchors, which Runtime.step refuses)",
-                             "a __post_init__ that refuses negative or non-finite parameters"),
-}
+KNOWN_GAPS: dict[str, tuple[str, str, str]] = {}  # gap -> (where, fault, fix); none known at present
 
 
 @dataclass
@@ -557,16 +549,16 @@ def _builder_args(scene: Scene, rng, runtime_cfg) -> tuple[str, object, FrameCon
     if r < 0.86:
         return ("step_type", [float(good), np.float64(good), True, str(good), None][int(rng.integers(5))], frame_cfg,
                 noise, Expect(errors=("step",)))
-    if r < 0.93:
+    if r < 0.93:  # configs are built inside the judged call (their own validation raises)
         kind = int(rng.integers(5))
-        fc = [FrameConfig(num_agent_slots=-int(rng.integers(1, 10))), FrameConfig(map_points=int(rng.integers(-2, 2))),
-              FrameConfig(keyframe_dt=float("nan")), FrameConfig(num_map_slots=-1),
-              FrameConfig(agent_range=(float("nan"), 50.0, -50.0, 50.0))][kind]
-        return "frame_config", good, fc, noise, Expect(any=True, gap="builder.frame_config")
+        fc = [dict(num_agent_slots=-int(rng.integers(1, 10))), dict(map_points=int(rng.integers(-2, 2))),
+              dict(keyframe_dt=float("nan")), dict(num_map_slots=-1),
+              dict(agent_range=(float("nan"), 50.0, -50.0, 50.0))][kind]
+        return "frame_config", good, partial(FrameConfig, **fc), noise, Expect(errors=("frame_config",))
     kind = int(rng.integers(4))
-    nc = [NoiseConfig(false_positives=-1.0), NoiseConfig(position_sigma=float("nan")),
-          NoiseConfig(miss_rate=float("nan")), NoiseConfig(false_positives=float("nan"))][kind]
-    return "noise_config", good, frame_cfg, nc, Expect(any=True, gap="builder.noise_config")
+    nc = [dict(false_positives=-1.0), dict(position_sigma=float("nan")), dict(miss_rate=float("nan")),
+          dict(false_positives=float("nan"))][kind]
+    return "noise_config", good, frame_cfg, partial(NoiseConfig, **nc), Expect(errors=("noise",))
 
 
 # --------------------------------------------------------------------------------------
@@ -1184,6 +1176,8 @@ def _run_builder_case(case, rng, reservoir, specials, rt, cfg, last, tally: _Tal
     mutation = f"{name}@{origin}"
     frame, exc = None, None
     try:
+        frame_cfg = frame_cfg() if isinstance(frame_cfg, partial) else frame_cfg
+        noise = noise() if isinstance(noise, partial) else noise
         frame = build_frame(scene, step, frame_cfg, noise)
     except Exception as e:
         exc = e

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import FrameError
 from .spec import AGENT_CLASSES
 
 # Typical (length, width, height) per class for false positives.
@@ -29,6 +30,9 @@ _CLASS_SIZE = {"VEHICLE": (4.5, 1.9, 1.6), "PEDESTRIAN": (0.7, 0.7, 1.75), "CYCL
                "TRAFFIC_CONE": (0.4, 0.4, 0.9), "TRAFFIC_BARRIER": (2.0, 0.5, 1.0), "OTHER": (1.0, 1.0, 1.0)}
 _FP_CLASS_P = {"VEHICLE": 0.5, "PEDESTRIAN": 0.3, "CYCLIST": 0.05, "TRAFFIC_CONE": 0.1,
                "TRAFFIC_BARRIER": 0.05, "OTHER": 0.0}
+
+
+_PROBABILITIES = ("miss_rate", "miss_rate_far", "map_miss_rate")
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,16 @@ class NoiseConfig:
     score_sigma: float = 0.0
     map_point_sigma: float = 0.0  # m
     map_miss_rate: float = 0.0
+
+    def __post_init__(self):
+        for name in self.__dataclass_fields__:
+            if name == "seed":
+                continue
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise FrameError(f"noise.{name}", f"must be a finite number >= 0, got {v!r}")
+            if name in _PROBABILITIES and v > 1:
+                raise FrameError(f"noise.{name}", f"is a probability, got {v!r}")
 
     @classmethod
     def camera_like(cls, seed: int = 0) -> "NoiseConfig":
