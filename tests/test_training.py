@@ -67,8 +67,11 @@ def test_forecast_losses_mask_and_direction():
     target[0, 2] += 10.0  # slot 2 is wrong but not matched
     found = torch.tensor([[True, True, False]])
     reg, cls = L.map_forecast_loss(pts, torch.tensor([[1.0, 1.0, 0.0]]), target, found, torch.ones(1, 3, dtype=torch.bool))
-    assert reg.item() == pytest.approx(0.0, abs=1e-6)
+    assert reg.item() == pytest.approx(0.0, abs=1e-5)
     assert cls.item() == pytest.approx(0.0, abs=1e-5)
+    shifted = pts + torch.tensor([0.3, 0.4])  # every point 0.5 m off: Chamfer 0.5 m
+    reg, _ = L.map_forecast_loss(shifted, torch.ones(1, 3), pts, found, torch.ones(1, 3, dtype=torch.bool))
+    assert reg.item() <= 0.5 + 1e-5
     anchor = torch.zeros(1, 2, 11)
     tgt = anchor.clone()
     tgt[0, 0, 0] = 2.0  # 2 m off in x
@@ -196,3 +199,30 @@ def test_ddp_with_two_processes(cache, tmp_path):
     _, _, info = load_checkpoint(out)
     assert info["processes"] == 2 and info["stages_done"] == [1, 2, 3]
     assert all(np.isfinite(h["loss"]) for h in info["loss_history"])
+
+
+def test_warm_start_makes_the_refiners_equal_the_baseline_heads():
+    from sparseworld.models.inputs import example_inputs
+    from sparseworld.models.stages import build_stages
+    from sparseworld.models.training.loop import warm_start
+    from sparseworld.runtime.config import get_config
+
+    cfg = get_config("tiny")
+    torch.manual_seed(0)
+    stages = build_stages(cfg)
+    base = stages["baseline_head"]
+    mi = example_inputs("motion_refiner", cfg, seed=1)
+    pi = example_inputs("planning_refiner", cfg, seed=2)
+    with torch.no_grad():
+        before = stages["motion_refiner"](**mi)[0]
+        want_motion = base.motion(mi["agent_feature"], mi["agent_anchor"])
+        want_plan = base.plan(pi["ego_feature"], pi["ego_status"], pi["command"])
+        assert not torch.allclose(before, want_motion[0], atol=1e-3)  # not equal by construction
+        warm_start(stages, 3)
+        for got, want in zip(stages["motion_refiner"](**mi), want_motion):
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+        for got, want in zip(stages["planning_refiner"](**pi), want_plan):
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+        warm_start(stages, 2)
+        fmp, b = stages["future_planner"].state_dict(), base.state_dict()
+        assert all(torch.equal(v, b[k]) for k, v in fmp.items())

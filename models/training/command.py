@@ -29,7 +29,7 @@ clipping, into one safetensors checkpoint (weights + config, loads without runni
               the planning loss over the modes of the ground-truth command, ego status L1
   2 world     Sparse Dreamer + Future Motion Planner, baseline frozen, rolled out for f steps
               as at inference; future agents supervised by track identity (focal + L1),
-              future map elements by matched polylines (focal + point-wise L1)
+              future map elements by matched polylines (focal + Chamfer)
   3 refiners  motion and planning refiners, world model frozen, plus the Safety-Critical Loss
 
 Mode anchors come from k-means over the training trajectories before stage 1. Training
@@ -77,8 +77,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     s = p.add_argument_group("schedule")
     s.add_argument("--stages", nargs="+", type=int, default=[1, 2, 3], choices=(1, 2, 3),
                    help="stages to run, in order (default 1 2 3)")
-    s.add_argument("--steps", nargs=3, type=int, default=[2500, 700, 1200], metavar=("S1", "S2", "S3"),
-                   help="optimizer steps of stages 1, 2, 3 (default 2500 700 1200)")
+    s.add_argument("--steps", nargs=3, type=int, default=[2500, 700, 900], metavar=("S1", "S2", "S3"),
+                   help="optimizer steps of stages 1, 2, 3 (default 2500 700 900)")
     s.add_argument("--batch", nargs="+", type=int, default=[16, 8, 8], metavar="B",
                    help="rows per process and step: one value, or one per stage (default 16 8 8)")
     s.add_argument("--lr", nargs="+", type=float, default=[4e-4, 3e-4, 3e-4], metavar="LR",

@@ -55,6 +55,7 @@ from sparseworld.runtime.imq import InstanceMemoryQueue, RolloutCache, seed_roll
 from sparseworld.runtime.rollout import MAX_FRAME_GAP, ego_motion, next_ego_status
 
 from ..checkpoint import load_checkpoint, save_checkpoint
+from ..layers import FFN, AttentionBlock
 from ..stages import build_stages
 from . import losses as L
 from .anchors import fit_anchors, set_anchors
@@ -77,7 +78,7 @@ class TrainConfig:
     data: tuple[str, ...] = ()  # folders or files, each optionally suffixed @offsets (e.g. out/sumo@0,2)
     val: tuple[str, ...] = ()  # validation scenes (model selection); never trained on
     stages: tuple[int, ...] = (1, 2, 3)
-    steps: tuple[int, int, int] = (2500, 700, 1200)
+    steps: tuple[int, int, int] = (2500, 700, 900)
     batch: tuple[int, int, int] = (16, 8, 8)  # rows per process and step
     lr: tuple[float, float, float] = (4e-4, 3e-4, 3e-4)
     weight_decay: float = 1e-3
@@ -466,6 +467,57 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
 
 
 # --------------------------------------------------------------------------------------
+# warm starts
+
+
+def zero_residuals(module: nn.Module) -> None:
+    """Zero the last projection of every residual branch: the module starts as the identity."""
+    for m in module.modules():
+        if isinstance(m, AttentionBlock):
+            nn.init.zeros_(m.attn.out.weight)
+            nn.init.zeros_(m.attn.out.bias)
+        elif isinstance(m, FFN):
+            nn.init.zeros_(m.net[-1].weight)
+            nn.init.zeros_(m.net[-1].bias)
+
+
+def _copy(dst: nn.Module, src: nn.Module) -> None:
+    dst.load_state_dict(src.state_dict())
+
+
+def warm_start(stages: dict, stage: int) -> None:
+    """Initialise the stages a stage trains from the baseline head it builds on.
+
+    - stage 2: the Future Motion Planner starts as a copy of the baseline head's planner
+      (same layers and heads, its own weights from then on); the dreamer starts at GIA
+      (its heads are zero-initialised by the model);
+    - stage 3: each refiner starts as the identity on the baseline's features (every residual
+      branch's last projection zeroed, the attention and FFN layers otherwise copied from the
+      baseline planner) with the baseline's motion / planning head, so that before training
+      the refined motion and plan equal the baseline's, and training refines them.
+    """
+    base = stages["baseline_head"]
+    if stage == 2:
+        fmp = stages["future_planner"]
+        _copy(fmp.core, base.core)
+        _copy(fmp.motion, base.motion)
+        _copy(fmp.plan, base.plan)
+    elif stage == 3:
+        mr, pr = stages["motion_refiner"], stages["planning_refiner"]
+        for name in ("agent_pos", "map_pos"):
+            _copy(getattr(mr.core, name), getattr(base.core, name))
+        mr.core.null_key.data.copy_(base.core.null_key.data)
+        if mr.core.context_time.shape == base.core.context_time.shape:
+            mr.core.context_time.data.copy_(base.core.context_time.data)
+        for dst, src in zip(mr.core.layers, base.core.layers):
+            _copy(dst, src)
+        zero_residuals(mr.core)
+        _copy(mr.motion, base.motion)
+        zero_residuals(pr)
+        _copy(pr.plan, base.plan)
+
+
+# --------------------------------------------------------------------------------------
 # the trainer
 
 
@@ -524,6 +576,8 @@ class Trainer:
 
     def _begin_stage(self, stage: int) -> None:
         i = stage - 1
+        if self.step == 0 and self._pending_optim is None:
+            warm_start(self.stages, stage)
         params = self._trainable(stage)
         self.optim = torch.optim.AdamW(params, lr=self.tc.lr[i], weight_decay=self.tc.weight_decay)
         self.objective = Objective(dict(self.stages), self.cfg, self.tc, stage)

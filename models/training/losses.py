@@ -8,8 +8,8 @@
 - Forecasting (world model): agents supervised by track identity, map elements by matched
   polylines (targets aligned to the slots by ``data.frame_record``): focal loss on the
   confidence of every occupied slot (target 1 where the slot's instance is still perceived
-  at that horizon), weighted L1 on the matched anchors, point-wise L1 on the matched
-  polylines (the better of both point orders).
+  at that horizon), weighted L1 on the matched anchors, the Chamfer distance to the matched
+  polylines (the distance the map AP thresholds; independent of the point order and spacing).
 
 All positions are compared in the current ego frame (predictions of the predicted ego
 frames are carried back with the rollout's own ego poses, as the runtime does).
@@ -112,12 +112,18 @@ def agent_forecast_loss(anchor, score, target, found, valid):
     return reg, cls
 
 
+def chamfer(points: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Chamfer distance ``[...]`` of point sets ``[..., Q, 2]``: the mean of both directed mean
+    nearest-point distances (the distance the map AP thresholds)."""
+    d = torch.sqrt(((points[..., :, None, :] - target[..., None, :, :]) ** 2).sum(-1) + 1e-12)  # [..., Q, Q]
+    return 0.5 * (d.min(-1).values.mean(-1) + d.min(-2).values.mean(-1))
+
+
 def map_forecast_loss(points, score, target, found, valid):
-    """Forecast polylines ``[B, M, Q, 2]`` (current ego frame) and confidences ``[B, M]`` of one horizon."""
+    """Forecast polylines ``[B, M, Q, 2]`` (current ego frame) and confidences ``[B, M]`` of one horizon:
+    Chamfer distance to the matched polyline, focal loss on the confidence."""
     pos = found & valid
-    fwd = (points - target).abs().sum(-1).mean(-1)  # [B, M]
-    rev = (points - target.flip(-2)).abs().sum(-1).mean(-1)
-    reg = _mean(torch.minimum(fwd, rev)[pos].sum(), pos.sum())
+    reg = _mean(chamfer(points, target)[pos].sum(), pos.sum())
     cls = focal_loss(score, pos, valid)
     return reg, cls
 
