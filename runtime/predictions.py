@@ -15,6 +15,9 @@ for (x forward, y left; :mod:`.spec`), exactly like :class:`.frames.GroundTruth`
   ``MAP_POINTS`` points, the future ones cut to the patch the ego perceives at ``t + h``.
 - ``motion`` (:class:`MotionForecast` or None): per slot of ``agents``, ``K`` modes of future
   centres every 0.5 s for 6 s, ``[S, K, 12, 2]``, and mode scores ``[S, K]``.
+- ``base_motion`` (:class:`MotionForecast` or None): for models that refine their motion,
+  the baseline head's motion before refinement (``motion`` is then the refined one); the
+  evaluation scores both.
 - ``plan`` (:class:`EgoPlan` or None): the ego plan candidates ``PLAN_CANDIDATES``, each the
   position of the ego reference point every 0.5 s for 3 s, ``[4, 6, 2]``, and which of them
   the predictor produced, ``[4]``.
@@ -74,6 +77,7 @@ class Prediction:
     future_map: MapSet  # stacked [H, S]
     motion: MotionForecast | None = None
     plan: EgoPlan | None = None
+    base_motion: MotionForecast | None = None
 
 
 def unstack(stacked, i: int):
@@ -132,10 +136,12 @@ def check_prediction(pred: Prediction) -> None:
     _check_agents("future_agents", pred.future_agents, (FORECAST_STEPS,))
     _check_map("map", pred.map, ())
     _check_map("future_map", pred.future_map, (FORECAST_STEPS,))
-    if pred.motion is not None:
-        _expect("motion.scores", pred.motion.scores, (s, None), "f")
-        k = pred.motion.scores.shape[1]
-        _expect("motion.trajs", pred.motion.trajs, (s, k, MOTION_STEPS, 2), "f", valid=pred.agents.mask)
+    for name in ("motion", "base_motion"):
+        motion = getattr(pred, name)
+        if motion is not None:
+            _expect(f"{name}.scores", motion.scores, (s, None), "f")
+            k = motion.scores.shape[1]
+            _expect(f"{name}.trajs", motion.trajs, (s, k, MOTION_STEPS, 2), "f", valid=pred.agents.mask)
     if pred.plan is not None:
         _expect("plan.mask", pred.plan.mask, (len(PLAN_CANDIDATES),), "b")
         _expect("plan.trajs", pred.plan.trajs, (len(PLAN_CANDIDATES), PLAN_STEPS, 2), "f", valid=pred.plan.mask)

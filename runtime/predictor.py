@@ -11,9 +11,8 @@ from .runtime import Runtime, to_prediction
 class RuntimePredictor:
     """Frames in scene order -> Predictions; resets at every new scene; fits frames to the model's slots."""
 
-    def __init__(self, runtime: Runtime, motion: str = "refined"):
+    def __init__(self, runtime: Runtime):
         self.runtime = runtime
-        self.motion = motion
         self.scene: str | None = None
 
     def __call__(self, frame: Frame) -> Prediction:
@@ -22,7 +21,7 @@ class RuntimePredictor:
             self.scene = frame.scene_id
         cfg = self.runtime.cfg
         fitted = resize_frame(frame, cfg.num_agents, cfg.num_map)
-        return to_prediction(fitted, self.runtime.step(fitted), self.motion)
+        return to_prediction(fitted, self.runtime.step(fitted))
 
 
 def load_predictor(path: str | Path) -> RuntimePredictor:

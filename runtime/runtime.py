@@ -177,8 +177,9 @@ class Runtime:
                           input_slots=checked.input_slots)
 
 
-def to_prediction(frame: Frame, result: StepResult, motion: str = "refined") -> Prediction:
-    """The evaluation harness's per-frame structure (horizons beyond the rollout are masked)."""
+def to_prediction(frame: Frame, result: StepResult) -> Prediction:
+    """The evaluation harness's per-frame structure (horizons beyond the rollout are masked):
+    the refined motion as ``motion``, the baseline head's as ``base_motion``."""
     f = result.forecast_agents.mask.shape[0]
     agents, maps = [], []
     for h in range(FORECAST_STEPS):
@@ -189,9 +190,9 @@ def to_prediction(frame: Frame, result: StepResult, motion: str = "refined") -> 
     sel = result.selection
     plan: EgoPlan = plan_from(base=sel.candidates["base"].trajectory, future=sel.candidates["future"].trajectory,
                               refined=sel.candidates["refined"].trajectory, selected=sel.adjusted)
-    chosen = result.motion_refined if motion == "refined" else result.motion_base
     return Prediction(agents=frame.agents, future_agents=stack_sets(agents), map=frame.map,
-                      future_map=stack_sets(maps), motion=chosen, plan=plan)
+                      future_map=stack_sets(maps), motion=result.motion_refined, plan=plan,
+                      base_motion=result.motion_base)
 
 
 def _horizon(stacked, h: int, like):

@@ -79,6 +79,7 @@ class MethodMetrics:
         self.map = [MapAccumulator() for _ in FORECAST_HORIZONS]
         self.horizon_frames = np.zeros(len(FORECAST_HORIZONS), dtype=np.int64)
         self.motion: MotionAccumulator | None = None
+        self.base_motion: MotionAccumulator | None = None
         self.planning: PlanningAccumulator | None = None
         self.seconds = 0.0  # time spent in the predictor
         self.frames = 0
@@ -96,6 +97,9 @@ class MethodMetrics:
         if pred.motion is not None:
             self.motion = self.motion or MotionAccumulator()
             self.motion.add(pred.agents, pred.motion, gt.agents, gt.agent_future, gt.agent_future_mask)
+        if pred.base_motion is not None:
+            self.base_motion = self.base_motion or MotionAccumulator()
+            self.base_motion.add(pred.agents, pred.base_motion, gt.agents, gt.agent_future, gt.agent_future_mask)
         if pred.plan is not None:
             self.planning = self.planning or PlanningAccumulator()
             self.planning.add(pred.plan, gt, truth.ego.center_offset)
@@ -113,6 +117,7 @@ class MethodMetrics:
                                        "agents_NDS": retention([r["NDS"] for r in agents]),
                                        "map_mAP": retention([r["mAP"] for r in maps])}},
             "motion": self.motion.result() if self.motion else None,
+            "base_motion": self.base_motion.result() if self.base_motion else None,
             "planning": self.planning.result() if self.planning else None,
             "frames": self.frames,
             "predict_ms": 1000.0 * self.seconds / max(self.frames, 1),

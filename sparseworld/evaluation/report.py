@@ -16,6 +16,7 @@ from .detection import DIST_THRESHOLDS
 from .mapping import CHAMFER_THRESHOLDS
 from .motion import MOTION_GROUPS
 from .planning import SECONDS
+from .targets import check_targets
 
 PLOT_NAME = "forecast_vs_horizon.png"
 _HORIZON_PLOTS = (("agents", "NDS", "Agents, NDS"), ("agents", "mAP", "Agents, mAP"), ("map", "mAP", "Map, mAP"))
@@ -28,7 +29,7 @@ def write_report(results: dict, out: Path) -> list[Path]:
     """Write metrics.json, report.md and the PNG into ``out`` (created); return their paths."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "metrics.json", out / "report.md", out / PLOT_NAME]
-    paths[0].write_text(json.dumps(results, indent=2) + "\n")
+    paths[0].write_text(json.dumps({**results, "targets": check_targets(results["methods"])}, indent=2) + "\n")
     paths[1].write_text(markdown(results))
     plot_horizons(results, paths[2])
     return paths
@@ -41,6 +42,7 @@ def markdown(results: dict) -> str:
              f"{len(setup['scenes'])} scenes ({', '.join(setup['scenes'])}), {setup['frames']} keyframes, "
              f"predictor inputs: {noise}, ground truth: exact; {setup['seconds']:.1f} s.", ""]
     horizons = [f"{t:.1f} s" for t in setup["horizons"]]
+    lines += _targets_section(methods)
     lines += _forecast_section(methods, horizons)
     lines += _motion_section(methods)
     lines += _planning_section(methods)
@@ -73,8 +75,22 @@ def _forecast_section(methods: dict, horizons: list[str]) -> list[str]:
     return lines
 
 
+def _targets_section(methods: dict) -> list[str]:
+    found = check_targets(methods)
+    if not found:
+        return []
+    lines = ["## Targets", "", "| method | target | passed | detail |", "|---|---|---|---|"]
+    lines += [f"| {t['method']} | {t['target']} | {'yes' if t['passed'] else '**no**'} | {t['detail']} |" for t in found]
+    return lines + [""]
+
+
 def _motion_section(methods: dict) -> list[str]:
-    rows = [(n, m["motion"]) for n, m in methods.items() if m["motion"]]
+    rows = []
+    for name, m in methods.items():
+        if m.get("base_motion"):
+            rows += [(f"{name} (base)", m["base_motion"]), (f"{name} (refined)", m["motion"])]
+        elif m["motion"]:
+            rows.append((name, m["motion"]))
     if not rows:
         return []
     lines = ["## Motion prediction", "",

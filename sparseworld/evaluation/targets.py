@@ -1,0 +1,78 @@
+"""The trained model's acceptance targets, checked on one evaluation's results.
+
+For every model-backed method (a method that is not a reference) of a run that also holds
+the references:
+
+- ``forecast``: its forecast beats every reference at every future horizon, for agents
+  (mAP and NDS) and the map (mAP);
+- ``motion``: its refined motion has a lower miss rate than its baseline head's motion, in
+  every motion group;
+- ``planning``: its refined trajectory collides less than its base trajectory (the average
+  over 1-3 s, VAD raster and oriented boxes) and its L2 is at most ``L2_ALLOWANCE`` times
+  the base's.
+
+Each target is a dict ``{"method", "target", "passed", "detail"}``; a target whose inputs
+are missing (no references, no base motion) is not listed.
+"""
+from __future__ import annotations
+
+from .references import REFERENCES
+
+L2_ALLOWANCE = 1.05
+FORECAST_SCORES = (("agents", "mAP"), ("agents", "NDS"), ("map", "mAP"))
+
+
+def check_targets(methods: dict) -> list[dict]:
+    refs = [n for n in REFERENCES if n in methods]
+    out = []
+    for name, m in methods.items():
+        if name in REFERENCES:
+            continue
+        if refs:
+            out.append(_forecast(name, m, {r: methods[r] for r in refs}))
+        if m.get("motion") and m.get("base_motion"):
+            out.append(_motion(name, m["motion"], m["base_motion"]))
+        plan = m.get("planning") or {}
+        if "base" in plan and "refined" in plan:
+            out.append(_planning(name, plan))
+    return out
+
+
+def _forecast(name: str, m: dict, refs: dict) -> dict:
+    worst = None  # (margin, where)
+    for part, key in FORECAST_SCORES:
+        for h, row in enumerate(m["forecast"][part]):
+            if h == 0:
+                continue
+            best_ref, best = max(((r, ref["forecast"][part][h][key]) for r, ref in refs.items()),
+                                 key=lambda x: -1.0 if x[1] is None else x[1])
+            ours = row[key]
+            if ours is None or best is None:
+                continue
+            margin = ours - best
+            if worst is None or margin < worst[0]:
+                worst = (margin, f"{part} {key} at {row['horizon']:.1f} s: {ours:.3f} vs {best_ref} {best:.3f}")
+    passed = worst is not None and worst[0] > 0
+    detail = "no comparable horizon" if worst is None else f"smallest margin {worst[0]:+.3f} ({worst[1]})"
+    return {"method": name, "target": "forecast beats every reference at every horizon, agents and map",
+            "passed": passed, "detail": detail}
+
+
+def _motion(name: str, refined: dict, base: dict) -> dict:
+    groups = [g for g in refined if refined[g] and base.get(g)]
+    parts = [f"{g} MR {refined[g]['MR']:.3f} refined vs {base[g]['MR']:.3f} base" for g in groups]
+    passed = bool(groups) and all(refined[g]["MR"] < base[g]["MR"] for g in groups)
+    return {"method": name, "target": "refined motion misses less than the baseline head's",
+            "passed": passed, "detail": "; ".join(parts)}
+
+
+def _planning(name: str, plan: dict) -> dict:
+    base, refined = plan["base"], plan["refined"]
+    cols = {p: (refined[p]["avg"], base[p]["avg"]) for p in ("collision_vad", "collision_box")}
+    l2_ratio = refined["L2"]["avg"] / max(base["L2"]["avg"], 1e-9)
+    passed = all(r < b for r, b in cols.values()) and l2_ratio <= L2_ALLOWANCE
+    detail = "; ".join(f"{p.split('_')[1]} collisions {100 * r:.2f}% refined vs {100 * b:.2f}% base"
+                       for p, (r, b) in cols.items())
+    detail += f"; L2 {refined['L2']['avg']:.2f} m vs {base['L2']['avg']:.2f} m ({l2_ratio:.3f}x, at most {L2_ALLOWANCE}x)"
+    return {"method": name, "target": "the planning refiner (trained with SCL) collides less than the base "
+            "trajectory without raising L2 more than 5%", "passed": passed, "detail": detail}

@@ -1,0 +1,43 @@
+"""The acceptance targets computed from an evaluation's results (hand-made numbers)."""
+from __future__ import annotations
+
+from sparseworld.evaluation.targets import check_targets
+
+
+def _forecast(score: float) -> dict:
+    rows = [{"horizon": 0.5 * h, "mAP": 1.0 if h == 0 else score - 0.01 * h,
+             "NDS": 1.0 if h == 0 else score - 0.01 * h} for h in range(5)]
+    return {"agents": rows, "map": [dict(r) for r in rows]}
+
+
+def _plan(col_base: float, col_refined: float, l2_base: float, l2_refined: float) -> dict:
+    cand = lambda col, l2: {"L2": {"avg": l2}, "collision_vad": {"avg": col}, "collision_box": {"avg": col}}  # noqa: E731
+    return {"base": cand(col_base, l2_base), "refined": cand(col_refined, l2_refined)}
+
+
+def _methods(model_score: float, mr_refined: float, plan: dict) -> dict:
+    ref = {"forecast": _forecast(0.8), "motion": None, "planning": None}
+    model = {"forecast": _forecast(model_score), "motion": {"car": {"MR": mr_refined}, "pedestrian": None},
+             "base_motion": {"car": {"MR": 0.2}, "pedestrian": None}, "planning": plan}
+    return {"projection": ref, "const-vel": ref, "eager": model}
+
+
+def test_a_model_that_wins_everywhere_passes_every_target():
+    found = {t["target"].split()[0]: t for t in check_targets(_methods(0.9, 0.15, _plan(0.02, 0.01, 1.0, 1.04)))}
+    assert set(found) == {"forecast", "refined", "the"}
+    assert all(t["passed"] and t["method"] == "eager" for t in found.values())
+
+
+def test_each_failure_is_reported_with_where_it_failed():
+    found = check_targets(_methods(0.8, 0.25, _plan(0.02, 0.01, 1.0, 1.06)))
+    assert [t["passed"] for t in found] == [False, False, False]
+    assert "0.5 s" in found[0]["detail"] and "+0.000" in found[0]["detail"]  # a tie is not a win
+    assert "0.250 refined vs 0.200 base" in found[1]["detail"]
+    assert "1.060x" in found[2]["detail"]
+    more_collisions = check_targets(_methods(0.9, 0.15, _plan(0.01, 0.02, 1.0, 1.0)))[2]
+    assert not more_collisions["passed"]
+
+
+def test_references_alone_have_no_targets():
+    ref = {"forecast": _forecast(0.8), "motion": None, "planning": None}
+    assert check_targets({"projection": ref, "copy-paste": ref}) == []
