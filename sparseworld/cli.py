@@ -1,4 +1,4 @@
-"""The ``sparseworld`` command: data, train, export, run, eval, bench, demo.
+"""The ``sparseworld`` command: data, train, export, run, parity, eval, bench, demo.
 
 Each subcommand imports what it needs when it runs, so ``sparseworld --help`` and the
 torch-free subcommands work on a runtime-only install.
@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sparseworld import __version__, cmd_demo, cmd_export, cmd_run
+from sparseworld import __version__, cmd_demo, cmd_export, cmd_parity, cmd_run
 from sparseworld.bench import command as bench_command
 from sparseworld.runtime.errors import SparseWorldError
 
@@ -20,6 +20,7 @@ typical flow:
   sparseworld train ...               train the stages (PyTorch)
   sparseworld export ...              export each stage to ONNX with a manifest
   sparseworld run ...                 stream scenes through the torch-free runtime
+  sparseworld parity ...              the runtime against PyTorch eager, frame by frame
   sparseworld eval ...                the paper's result tables on real scenes
   sparseworld bench ...               the paper's efficiency table, measured here
 """
@@ -162,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     cmd_export.add_parser(sub)
     cmd_run.add_parser(sub)
+    cmd_parity.add_parser(sub)
     _add_eval(sub)
     bench_command.add_parser(sub)
     cmd_demo.add_parser(sub)

@@ -172,28 +172,30 @@ def test_first_frame_gap_reset_and_time_going_backwards(tiny_artifacts):
         rt.step(build_frame(scene, int(steps[2]), fcfg))
 
 
-def test_runtime_matches_the_eager_pipeline(tiny_artifacts):
+def test_runtime_matches_the_eager_pipeline(tiny_artifacts, tmp_path):
+    import json
+    import shutil
+
+    from sparseworld.export.parity import MIN_SAME_SELECTION, run_parity, write_parity
     from sparseworld.models.runner import TorchRunner
     from sparseworld.runtime.runtime import Runtime
 
     folder, stages, _ = tiny_artifacts
-    ort_rt, eager = Runtime.from_artifacts(folder), Runtime(CFG, TorchRunner(stages))
-    fcfg = CFG.frame_config(ground_truth=False)
-    same, frames = 0, 0
-    for path in sorted(NUSCENES.glob("*.pkl"))[:3]:
-        scene = load_scene(path)
-        ort_rt.reset()
-        eager.reset()
-        for s in keyframe_steps(scene)[:8]:
-            frame = build_frame(scene, int(s), fcfg, NoiseConfig.camera_like())
-            a, b = ort_rt.step(frame), eager.step(frame)
-            mask = frame.agents.mask
-            np.testing.assert_allclose(a.forecast_agents.anchors[:, mask, :2], b.forecast_agents.anchors[:, mask, :2],
-                                       atol=1e-3)
-            np.testing.assert_allclose(a.plan, b.plan, atol=1e-3)
-            same += a.selection.selected == b.selection.selected
-            frames += 1
-    assert same / frames >= 0.999
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    for path in sorted(NUSCENES.glob("*.pkl"))[:2]:
+        shutil.copy(path, scenes)
+    report = run_parity(Runtime(CFG, TorchRunner(stages)), Runtime.from_artifacts(folder), [scenes],
+                        NoiseConfig.camera_like(), progress=False)
+    s = report.summary()
+    assert s["scenes"] == 2 and s["frames"] > 60
+    assert s["same_selection"] >= MIN_SAME_SELECTION and report.passed
+    assert s["plan_m"]["max"] < 1e-3 and s["motion_m"]["max"] < 1e-3
+    assert max(d["max"] for d in s["agent_drift_m"] + s["map_drift_m"]) < 1e-3
+    json_path, md_path = write_parity(report, tmp_path / "parity", {"reference": "eager", "candidate": "ort",
+                                                                     "noise": "camera"})
+    assert json.loads(json_path.read_text())["summary"]["frames"] == s["frames"]
+    assert "Same ATS selection on" in md_path.read_text()
 
 
 def test_host_geometry_of_the_rollout_is_float64():

@@ -1,0 +1,58 @@
+"""``sparseworld parity``: the exported runtime against the PyTorch eager pipeline, frame by frame."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from sparseworld.paths import shipped_checkpoint, shipped_scenes
+from sparseworld.runtime.errors import ArtifactError
+
+
+def default_scenes() -> list[Path]:
+    root = shipped_scenes()
+    return [root / "nuscenes-mini", root / "ngsim" / "train", root / "ngsim" / "val"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "parity", help="frame-level parity report: exported runtime vs the PyTorch eager pipeline",
+        description="Stream every keyframe of the scenes through two runtimes that differ only in their stage "
+                    "runner: the exported ONNX artifacts (onnxruntime) and the checkpoint they were exported "
+                    "from (PyTorch eager). Reports how often Adaptive Trajectory Selection picks the same "
+                    "candidate (bar: 99.9%%), the distance between the adjusted plans, and forecast and motion "
+                    "differences. Writes parity.json and parity.md; exit status 1 below the bar.")
+    p.add_argument("--artifacts", type=Path, required=True, help="artifact folder from `sparseworld export`")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="the checkpoint the artifacts were exported from (default: the shipped one)")
+    p.add_argument("--scenes", type=Path, nargs="+", default=None, metavar="DIR",
+                   help="scene folders (default: every shipped scene: nuScenes-mini, NGSIM train and val)")
+    p.add_argument("--noise", choices=("oracle", "camera"), default="camera",
+                   help="perception stand-in on the inputs (default camera)")
+    p.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sparseworld.export.parity import run_parity, write_parity
+    from sparseworld.models.predictor import eager_runtime
+    from sparseworld.runtime.manifest import sha256_file
+    from sparseworld.runtime.noise import NoiseConfig
+    from sparseworld.runtime.runtime import Runtime
+
+    ckpt = args.checkpoint or shipped_checkpoint("small")
+    candidate = Runtime.from_artifacts(args.artifacts)
+    exported_from = json.loads((args.artifacts / "manifest.json").read_text())["weights"].get("sha256")
+    if exported_from != sha256_file(ckpt):
+        raise ArtifactError(str(args.artifacts / "manifest.json"), "weights.sha256",
+                            f"the artifacts were not exported from {ckpt}; pass --checkpoint with their checkpoint")
+    noise = NoiseConfig.camera_like(0) if args.noise == "camera" else NoiseConfig()
+    report = run_parity(eager_runtime(ckpt), candidate, args.scenes or default_scenes(), noise)
+    setup = {"reference": f"PyTorch eager, {ckpt}", "candidate": f"onnxruntime, {args.artifacts}",
+             "noise": args.noise}
+    paths = write_parity(report, args.out, setup)
+    s = report.summary()
+    print(f"same ATS selection on {100 * s['same_selection']:.2f}% of {s['frames']} frames "
+          f"({'passed' if s['passed'] else 'FAILED'}); adjusted plans differ by at most {s['plan_m']['max']:.2e} m")
+    print("wrote " + ", ".join(map(str, paths)))
+    return 0 if report.passed else 1
