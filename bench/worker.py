@@ -5,7 +5,8 @@ Backends (all run the same frame loop and trajectory selection, ``runtime.runtim
 - ``pytorch-eager``: the ``models/`` code, fp32;
 - ``pytorch-compile-bf16``: each stage ``torch.compile``d with frozen weights (inductor
   freezing) under bf16 autocast, PyTorch's best CPU path (AMX bf16 here);
-- ``runtime-fp32`` / ``runtime-fp32-noarena``: onnxruntime, fp32, with / without the arena;
+- ``runtime-fp32`` / ``runtime-fp32-arena``: onnxruntime, fp32, the runtime's default (memory
+  arena and memory patterns off) / with both on;
 - ``runtime-fast``: onnxruntime, the int8 graphs and the top-K fast path;
 - ``dense-runtime``: the dense occupancy reference (``bench/dense.py``, ``dense.onnx`` in the
   artifacts folder given), f steps per frame by onnxruntime.
@@ -24,7 +25,7 @@ from pathlib import Path
 
 from sparseworld.bench.measure import peak_rss_mb, rss_mb
 
-BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-noarena", "runtime-fast",
+BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-arena", "runtime-fast",
             "dense-runtime")
 
 
@@ -69,7 +70,7 @@ def make_runtime(backend: str, artifacts: Path, threads: int):
     if backend.startswith("runtime"):
         fast = backend == "runtime-fast"
         return Runtime.from_artifacts(artifacts, threads=threads, precision="int8" if fast else "fp32",
-                                      arena=backend != "runtime-fp32-noarena", fast_path=fast)
+                                      arena=backend == "runtime-fp32-arena", fast_path=fast)
     import torch
 
     torch.set_num_threads(threads)

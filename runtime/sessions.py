@@ -11,14 +11,20 @@ from .manifest import FAST_STAGES, Manifest
 _ORT_TYPES = {"float32": "tensor(float)", "int64": "tensor(int64)", "bool": "tensor(bool)"}
 
 
-def session_options(threads: int | None = None, arena: bool = True) -> ort.SessionOptions:
-    """Sequential execution, full graph optimisation, ``threads`` intra-op threads (None: all cores)."""
+def session_options(threads: int | None = None, arena: bool = False) -> ort.SessionOptions:
+    """Sequential execution, full graph optimisation, ``threads`` intra-op threads (None: all cores).
+
+    ``arena``: onnxruntime's CPU memory arena and memory-pattern planning. Off by default:
+    measured on the paper config (``sparseworld bench``, runtime-fp32 against runtime-fp32-arena)
+    it about halves the peak resident memory at no measurable latency cost.
+    """
     opts = ort.SessionOptions()
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.intra_op_num_threads = threads or 0
     opts.inter_op_num_threads = 1
     opts.enable_cpu_mem_arena = arena
+    opts.enable_mem_pattern = arena
     opts.log_severity_level = 3
     return opts
 
@@ -26,7 +32,7 @@ def session_options(threads: int | None = None, arena: bool = True) -> ort.Sessi
 class OrtRunner:
     """One onnxruntime session per stage; a stage without a graph of ``precision`` falls back to fp32."""
 
-    def __init__(self, manifest: Manifest, precision: str = "fp32", threads: int | None = None, arena: bool = True,
+    def __init__(self, manifest: Manifest, precision: str = "fp32", threads: int | None = None, arena: bool = False,
                  fast: bool = False):
         """``fast``: the dreamer and FMP graphs of the fast path (top-K agent slots; see fastpath.py)."""
         where = manifest.folder / "manifest.json"
