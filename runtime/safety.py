@@ -113,14 +113,30 @@ def ego_objects_of(ego: np.ndarray, pool: BoxPool | None = None) -> list:
     return [make(b) for b in ego]
 
 
+_NEAR_SLACK = 1e-6  # m: boxes that touch to rounding count as near (fcl decides)
+
+
 def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
-    """``[P, K]``: agents whose bounding circle comes within ``margin`` of the ego box's at that
-    step (ego ``[P, 5]`` or ``[C, P, 5]`` for any of C trajectories; agents ``[P, K, 5]``)."""
-    ego = ego.reshape(-1, *ego.shape[-2:])  # [C, P, 5]
-    r_ego = 0.5 * np.hypot(ego[..., 3], ego[..., 4])[..., None]  # [C, P, 1]
-    r = 0.5 * np.hypot(agents[..., 3], agents[..., 4])  # [P, K]
-    gap = np.hypot(agents[..., 0] - ego[..., 0, None], agents[..., 1] - ego[..., 1, None]) - r - r_ego
-    return mask & (gap < margin).any(axis=0)
+    """``[P, K]``: agent boxes that overlap the ego box grown by ``margin`` on every side at that
+    step, for any of the ego trajectories (ego ``[P, 5]`` or ``[C, P, 5]``; agents ``[P, K, 5]``).
+
+    A separating-axis test on the four box axes, in numpy: exact for the grown rectangles,
+    which contain every point within ``margin`` of the ego box, so no agent closer than
+    ``margin`` is left out; fcl then measures only these pairs.
+    """
+    e = ego.reshape(-1, *ego.shape[-2:])[:, :, None, :]  # [C, P, 1, 5]
+    grow = 2.0 * (margin + _NEAR_SLACK)
+    el, ew = 0.5 * (e[..., 3] + grow), 0.5 * (e[..., 4] + grow)  # half sizes of the grown ego box
+    al, aw = 0.5 * agents[..., 3], 0.5 * agents[..., 4]  # [P, K]
+    dx, dy = agents[..., 0] - e[..., 0], agents[..., 1] - e[..., 1]  # [C, P, K]
+    ce, se = np.cos(e[..., 2]), np.sin(e[..., 2])
+    ca, sa = np.cos(agents[..., 2]), np.sin(agents[..., 2])
+    c, s = np.abs(ce * ca + se * sa), np.abs(se * ca - ce * sa)  # |cos|, |sin| of the relative yaw
+    apart = ((np.abs(dx * ce + dy * se) > el + al * c + aw * s)
+             | (np.abs(dy * ce - dx * se) > ew + al * s + aw * c)
+             | (np.abs(dx * ca + dy * sa) > al + el * c + ew * s)
+             | (np.abs(dy * ca - dx * sa) > aw + el * s + ew * c))
+    return mask & (~apart).any(axis=0)
 
 
 class Obstacles:

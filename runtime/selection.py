@@ -51,16 +51,17 @@ class Selection:
 
 def forecast_boxes(motion: np.ndarray, motion_score: np.ndarray, anchors: np.ndarray, score: np.ndarray,
                    mask: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Obstacle boxes ``[P, A, 5]`` and mask ``[P, A]`` from each agent's best motion mode."""
-    a = len(mask)
-    best = motion_score.argmax(-1)  # [A]
-    path = motion[np.arange(a), best, :steps].astype(np.float64)  # [A, P, 2]
-    yaw0 = np.arctan2(anchors[:, 6], anchors[:, 7]).astype(np.float64)
-    yaw = trajectory_headings(path, anchors[:, :2], yaw0)  # [A, P]
-    size = np.exp(anchors[:, 3:5].astype(np.float64))  # [A, 2]
-    boxes = np.concatenate([path, yaw[..., None], np.broadcast_to(size[:, None], (a, steps, 2))], -1)
-    keep = mask & (score >= MIN_OBSTACLE_SCORE)
-    return boxes.transpose(1, 0, 2), np.broadcast_to(keep, (steps, a))
+    """Obstacle boxes ``[P, n, 5]`` and mask ``[P, n]`` from the best motion mode of each of the
+    ``n`` agent slots that hold an obstacle (occupied, score at least MIN_OBSTACLE_SCORE)."""
+    keep = np.flatnonzero(mask & (score >= MIN_OBSTACLE_SCORE))
+    n = len(keep)
+    best = motion_score[keep].argmax(-1)  # [n]
+    path = motion[keep, best, :steps].astype(np.float64)  # [n, P, 2]
+    a = anchors[keep].astype(np.float64)
+    yaw = trajectory_headings(path, a[:, :2], np.arctan2(a[:, 6], a[:, 7]))  # [n, P]
+    size = np.exp(a[:, 3:5])  # [n, 2]
+    boxes = np.concatenate([path, yaw[..., None], np.broadcast_to(size[:, None], (n, steps, 2))], -1)
+    return boxes.transpose(1, 0, 2), np.ones((steps, n), bool)
 
 
 def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[np.ndarray, np.ndarray]],

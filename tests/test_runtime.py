@@ -1,6 +1,7 @@
 """The embedded runtime: instance caches, trajectory selection, torch-free operation, parity with eager."""
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 
@@ -275,3 +276,27 @@ def test_fcl_objects_are_reused_from_frame_to_frame():
         for n in cands:
             assert sel.candidates[n].collides == first.candidates[n].collides
             np.testing.assert_allclose(sel.candidates[n].sav, first.candidates[n].sav, atol=1e-9)
+
+
+def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
+    """near_mask (numpy separating axes on the grown ego box) against fcl's signed distance on
+    random oriented boxes: no pair closer than the margin is dropped, and none farther than the
+    grown box's corners (sqrt(2) x margin) is kept."""
+    from sparseworld.runtime.safety import box_object, near_mask, signed_distance
+
+    rng = np.random.default_rng(0)
+    kept = dropped = 0
+    for _ in range(2000):
+        ego = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-3, 3), rng.uniform(1, 6), rng.uniform(0.5, 3)])
+        agent = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-3, 3), rng.uniform(0.3, 6),
+                          rng.uniform(0.3, 3)])
+        d, _ = signed_distance(box_object(ego), box_object(agent))
+        for margin in (0.0, 0.5):
+            near = near_mask(ego[None], agent[None, None], np.ones((1, 1), bool), margin)[0, 0]
+            if d < margin:
+                assert near, (ego, agent, d, margin)
+                kept += 1
+            elif d > math.sqrt(2) * margin + 1e-4:
+                assert not near, (ego, agent, d, margin)
+                dropped += 1
+    assert kept > 500 and dropped > 500  # both sides were exercised
