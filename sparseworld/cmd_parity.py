@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Stream every keyframe of the scenes through two runtimes that differ only in their stage "
                     "runner: the exported ONNX artifacts (onnxruntime) and the checkpoint they were exported "
                     "from (PyTorch eager). Reports how often Adaptive Trajectory Selection picks the same "
-                    "candidate (bar: 99.9%%), the distance between the adjusted plans, and forecast and motion "
+                    "candidate (bar: 99.9%), the distance between the adjusted plans, and forecast and motion "
                     "differences. Writes parity.json and parity.md; exit status 1 below the bar.")
     p.add_argument("--artifacts", type=Path, required=True, help="artifact folder from `sparseworld export`")
     p.add_argument("--checkpoint", type=Path, default=None,
