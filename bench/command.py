@@ -184,14 +184,16 @@ def targets(report: dict) -> list[dict]:
     roof = report["roofline"].get("runtime-fp32", {}).get("dreamer_step")
     if roof:
         add("fp32 Sparse Dreamer >= 60% of fp32 matmul peak", roof["percent_of_peak"], roof["percent_of_peak"] >= 60, "%")
-    if "runtime-fp32 / pytorch-eager" in rat:
-        v = rat["runtime-fp32 / pytorch-eager"]["IM"]
-        add("IM runtime <= 0.5 x PyTorch eager", v, v <= 0.5, "x")
-    if "runtime-fp32" in r and "error" not in r["runtime-fp32"]:
-        lat = r["runtime-fp32"]["latency_ms"]
-        share = lat["host"]["p50"] / lat["IGT"]["p50"] * 100
-        add("host time outside session.run (whole frame) < 5% of IGT", share, share < 5, "%")
-        add("ATS < 2 ms per frame", lat["ATS"]["p50"], lat["ATS"]["p50"] < 2, "ms")
+    for b in ("runtime-fp32", "runtime-fast"):
+        if f"{b} / pytorch-eager" in rat:
+            v = rat[f"{b} / pytorch-eager"]["IM"]
+            add(f"IM {b} <= 0.5 x PyTorch eager", v, v <= 0.5, "x")
+    for b in ("runtime-fp32", "runtime-fast"):
+        if b in r and "error" not in r[b]:
+            lat = r[b]["latency_ms"]
+            share = lat["host"]["p50"] / lat["IGT"]["p50"] * 100
+            add(f"host time outside session.run (whole frame, {b}) < 5% of IGT", share, share < 5, "%")
+            add(f"ATS < 2 ms per frame ({b})", lat["ATS"]["p50"], lat["ATS"]["p50"] < 2, "ms")
     for b in ("runtime-fp32", "runtime-fast"):
         key = f"dense-runtime / {b}"
         if key in rat:

@@ -138,10 +138,13 @@ def load_scene(path: str | Path) -> Scene:
 
 
 def scene_files(folder: str | Path) -> list[Path]:
-    """The scene files (``*.pkl``) of a folder, sorted; an error if there are none."""
+    """The scene files (``*.pkl``) of a folder, sorted, or a single ``*.pkl`` file; an error if
+    there are none."""
     folder = Path(folder)
+    if folder.is_file() and folder.suffix == ".pkl":
+        return [folder]
     if not folder.is_dir():
-        raise SceneError(str(folder), "folder", "does not exist or is not a folder")
+        raise SceneError(str(folder), "folder", "does not exist or is neither a folder nor a *.pkl file")
     files = sorted(folder.glob("*.pkl"))
     if not files:
         raise SceneError(str(folder), "folder", "holds no scene files (*.pkl)")

@@ -113,8 +113,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--predictor", nargs="+", choices=PREDICTOR_NAMES, default=list(REFERENCES), metavar="NAME",
                    help=f"one or more of {', '.join(PREDICTOR_NAMES)} (default: the references "
                         f"{' '.join(REFERENCES)}); {' and '.join(MODEL_PREDICTORS)} need trained models")
-    p.add_argument("--scenes", nargs="+", type=Path, required=True, metavar="DIR",
-                   help="folders of ScenarioNet *.pkl scenes")
+    p.add_argument("--scenes", nargs="+", type=Path, required=True, metavar="SRC",
+                   help="folders of ScenarioNet *.pkl scenes, or single *.pkl files")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.add_argument("--noise", choices=("oracle", "camera"), default="oracle",
                    help="perception stand-in on the predictors' inputs; the ground truth stays exact "
