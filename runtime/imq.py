@@ -76,10 +76,10 @@ class FrameRing:
     def newest(self) -> int:
         return (self.count - 1) % self.capacity
 
-    def _slot_index(self, i: int, track_id, map_points, map_mask, carried_map):
-        """For each current slot: the cached slot of entry i and whether one was found (identity here)."""
-        n = self.cfg.num_instances
-        return np.arange(n), np.ones(n, bool)
+    def _slot_index(self, i: int, track_id, map_points, map_mask, rel):
+        """For each current slot: the cached slot of entry i (``rel``: its pose in the current
+        frame) and whether one was found; None: the identity, every slot found."""
+        return None, None
 
     def feeds(self, pose: np.ndarray, time: float, track_id: np.ndarray | None = None,
               map_points: np.ndarray | None = None, map_mask: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -99,14 +99,20 @@ class FrameRing:
                 self.past_pose[0, j] = 0.0
                 continue
             rel = relative_pose(pose, self.pose[i])  # cached frame in the current one
-            carried_map = to_parent(self.map_points[i], rel)  # [M, Q, 2]
-            idx, found = self._slot_index(i, track_id, map_points, map_mask, carried_map)
-            keep = found & self.mask[i, idx]
+            idx, found = self._slot_index(i, track_id, map_points, map_mask, rel)
+            if idx is None:  # identity: plain copies (predicted frames)
+                keep = self.mask[i].copy()
+                np.copyto(self.past_feature[0, j], self.feature[i])
+                anchors = self.agent_anchor[i]
+                idx = np.arange(self.cfg.num_instances)
+            else:
+                keep = found & self.mask[i, idx]
+                np.take(self.feature[i], idx, axis=0, out=self.past_feature[0, j])
+                anchors = self.agent_anchor[i, idx[:a]]
             self.aligned.append((i, idx, keep))
-            np.take(self.feature[i], idx, axis=0, out=self.past_feature[0, j])
             self.past_feature[0, j][~keep] = 0.0
             self.past_mask[0, j] = keep
-            carried = transform_anchors(self.agent_anchor[i, idx[:a]], rel)
+            carried = transform_anchors(anchors, rel)
             carried[~keep[:a]] = 0.0
             self.past_agent_anchor[0, j] = carried
             self.past_time[0, j] = time - self.time[i]
@@ -122,8 +128,9 @@ class RolloutCache(FrameRing):
 class InstanceMemoryQueue(FrameRing):
     """Recorded frames: slots re-associated by track id (agents) and map centroid (map)."""
 
-    def _slot_index(self, i: int, track_id, map_points, map_mask, carried_map):
+    def _slot_index(self, i: int, track_id, map_points, map_mask, rel):
         a, m, n = self.cfg.num_agents, self.cfg.num_map, self.cfg.num_instances
+        carried_map = to_parent(self.map_points[i], rel)  # [M, Q, 2]
         idx = np.arange(n)
         found = np.ones(n, bool)
         # agents: the cached slot with the same track id (false positives, id -1, never match)

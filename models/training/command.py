@@ -86,6 +86,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     s.add_argument("--weight-decay", type=float, default=1e-3, help="AdamW weight decay (default 1e-3)")
     s.add_argument("--clip", type=float, default=10.0, help="gradient norm clip (default 10)")
     s.add_argument("--warmup", type=int, default=50, help="linear warm-up steps of each stage (default 50)")
+    s.add_argument("--loss-weight", nargs="+", default=[], metavar="NAME=W",
+                   help="override loss weights, e.g. --loss-weight scl=0.3 (names: the fields of "
+                        "losses.LossWeights)")
     s.add_argument("--theta", type=float, default=0.5, help="safety margin of the Safety-Critical Loss, m (0.5)")
     s.add_argument("--val-every", type=int, default=250,
                    help="validate every N steps and keep each stage's best weights (default 250; 0: at stage ends only)")
@@ -116,6 +119,24 @@ def _per_stage(values: list, name: str) -> tuple:
     return tuple(values)
 
 
+def _loss_weights(pairs: list[str]):
+    from dataclasses import fields, replace
+
+    from .losses import LossWeights
+    names = {f.name for f in fields(LossWeights)}
+    changes = {}
+    for pair in pairs:
+        name, _, value = pair.partition("=")
+        if name not in names or not value:
+            raise SystemExit(f"sparseworld train: --loss-weight {pair!r}: expected NAME=W with NAME one of "
+                             f"{', '.join(sorted(names))}")
+        try:
+            changes[name] = float(value)
+        except ValueError:
+            raise SystemExit(f"sparseworld train: --loss-weight {pair!r}: {value!r} is not a number") from None
+    return replace(LossWeights(), **changes)
+
+
 def run(args: argparse.Namespace) -> int:
     from .loop import Trainer, TrainConfig, init_distributed
 
@@ -136,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
                          lr=_per_stage(args.lr, "--lr"), weight_decay=args.weight_decay, warmup=args.warmup,
                          clip=args.clip, seed=args.seed, oracle_offsets=tuple(args.oracle_offsets), theta=args.theta,
                          val_every=args.val_every, log_every=args.log_every, save_every=args.save_every,
-                         cache=str(args.cache))
+                         cache=str(args.cache), weights=_loss_weights(args.loss_weight))
         trainer = Trainer(tc, out, state_path=args.state, init=args.init, threads=threads,
                           progress=not args.no_progress, d=d)
     path = trainer.run()
