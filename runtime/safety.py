@@ -116,27 +116,32 @@ def ego_objects_of(ego: np.ndarray, pool: BoxPool | None = None) -> list:
 _NEAR_SLACK = 1e-6  # m: boxes that touch to rounding count as near (fcl decides)
 
 
-def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
-    """``[P, K]``: agent boxes that overlap the ego box grown by ``margin`` on every side at that
-    step, for any of the ego trajectories (ego ``[P, 5]`` or ``[C, P, 5]``; agents ``[P, K, 5]``).
-
-    A separating-axis test on the four box axes, in numpy: exact for the grown rectangles,
-    which contain every point within ``margin`` of the ego box, so no agent closer than
-    ``margin`` is left out; fcl then measures only these pairs.
-    """
+def separation(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:
+    """``[C, P, K]``: the largest gap between the projections of ego box ``ego[c, t]`` and agent
+    box ``agents[t, k]`` onto the four box axes (ego ``[C, P, 5]`` or ``[P, 5]``; agents
+    ``[P, K, 5]``). A lower bound of the distance between the boxes, and <= 0 exactly when
+    they overlap (separating axes), so it screens the pairs fcl has to measure."""
     e = ego.reshape(-1, *ego.shape[-2:])[:, :, None, :]  # [C, P, 1, 5]
-    grow = 2.0 * (margin + _NEAR_SLACK)
-    el, ew = 0.5 * (e[..., 3] + grow), 0.5 * (e[..., 4] + grow)  # half sizes of the grown ego box
+    el, ew = 0.5 * e[..., 3], 0.5 * e[..., 4]
     al, aw = 0.5 * agents[..., 3], 0.5 * agents[..., 4]  # [P, K]
     dx, dy = agents[..., 0] - e[..., 0], agents[..., 1] - e[..., 1]  # [C, P, K]
     ce, se = np.cos(e[..., 2]), np.sin(e[..., 2])
     ca, sa = np.cos(agents[..., 2]), np.sin(agents[..., 2])
     c, s = np.abs(ce * ca + se * sa), np.abs(se * ca - ce * sa)  # |cos|, |sin| of the relative yaw
-    apart = ((np.abs(dx * ce + dy * se) > el + al * c + aw * s)
-             | (np.abs(dy * ce - dx * se) > ew + al * s + aw * c)
-             | (np.abs(dx * ca + dy * sa) > al + el * c + ew * s)
-             | (np.abs(dy * ca - dx * sa) > aw + el * s + ew * c))
-    return mask & (~apart).any(axis=0)
+    gaps = (np.abs(dx * ce + dy * se) - el - al * c - aw * s,
+            np.abs(dy * ce - dx * se) - ew - al * s - aw * c,
+            np.abs(dx * ca + dy * sa) - al - el * c - ew * s,
+            np.abs(dy * ca - dx * sa) - aw - el * s - ew * c)
+    return np.maximum(np.maximum(gaps[0], gaps[1]), np.maximum(gaps[2], gaps[3]))
+
+
+def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float,
+              sep: np.ndarray | None = None) -> np.ndarray:
+    """``[P, K]``: agent boxes that may come within ``margin`` of the ego box at that step, for
+    any of the ego trajectories (see :func:`separation`; ``sep``: its value, if computed).
+    No pair closer than ``margin`` is left out."""
+    sep = separation(ego, agents) if sep is None else sep
+    return mask & (sep < margin + _NEAR_SLACK).any(axis=0)
 
 
 class Obstacles:
@@ -154,23 +159,30 @@ class Obstacles:
             obj = self._objects[(t, k)] = self._make(self.boxes[t, k])
         return obj
 
-    def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: list | None = None) -> np.ndarray:
+    def separation(self, egos: np.ndarray) -> np.ndarray:
+        """:func:`separation` of ego boxes ``[C, P, 5]`` from these agents ``[C, P, K]``."""
+        return separation(egos, self.boxes)
+
+    def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: list | None = None,
+            sep: np.ndarray | None = None) -> np.ndarray:
         """Safety Adjustment Vectors ``[P, 2]`` of ego boxes ``[P, 5]`` (see the module docstring);
-        ``ego_objects``: their fcl objects, if the caller made them already."""
+        ``ego_objects``: their fcl objects, ``sep``: ``[P, K]`` separations, if made already."""
         out = np.zeros((len(ego), 2))
         objs = ego_objects or ego_objects_of(ego)
-        for t, k in np.argwhere(near_mask(ego, self.boxes, self.mask, theta)):
+        near = near_mask(ego, self.boxes, self.mask, theta, None if sep is None else sep[None])
+        for t, k in np.argwhere(near):
             d, n = signed_distance(objs[t], self.object(t, k))
             if d < theta:
                 out[t] += (theta - d) * n
         return out
 
-    def collisions(self, egos: np.ndarray, ego_objects: list | None = None) -> np.ndarray:
+    def collisions(self, egos: np.ndarray, ego_objects: list | None = None, sep: np.ndarray | None = None) -> np.ndarray:
         """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box at step t? One python-fcl
-        broadphase manager per step holds the agents near any of the C trajectories."""
+        broadphase manager per step holds the agents that may touch any of the C trajectories
+        (``sep``: their separations ``[C, P, K]``, if made already)."""
         egos = egos.reshape(-1, *egos.shape[-2:])
         objs = ego_objects or [ego_objects_of(e) for e in egos]
-        near = near_mask(egos, self.boxes, self.mask, 0.0)
+        near = near_mask(egos, self.boxes, self.mask, 0.0, sep)
         hit = np.zeros(egos.shape[:2], bool)
         for t in np.flatnonzero(near.any(axis=1)):
             manager = fcl.DynamicAABBTreeCollisionManager()

@@ -77,12 +77,13 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
     egos = np.stack([ego_boxes(t, ego_size, center_offset) for t in trajs])  # [3, P, 5]
     objects = [ego_objects_of(e, pool) for e in egos]
     obstacles = [Obstacles(b, m, pool) for b, m in forecasts]
+    seps = [obs.separation(egos) for obs in obstacles]  # [3, P, K] per forecast, screens the fcl queries
     steps = np.zeros(egos.shape[:2], bool)
-    for obs in obstacles:
-        steps |= obs.collisions(egos, objects)
+    for obs, sep in zip(obstacles, seps):
+        steps |= obs.collisions(egos, objects, sep)
     reports = {}
     for i, name in enumerate(names):
-        worst = max((obs.sav(egos[i], theta, objects[i]) for obs in obstacles), key=scl)
+        worst = max((obs.sav(egos[i], theta, objects[i], sep[i]) for obs, sep in zip(obstacles, seps)), key=scl)
         reports[name] = CandidateReport(name, trajs[i], bool(steps[i].any()), steps[i], scl(worst), worst)
     free = [n for n in TIE_ORDER if not reports[n].collides]
     eligible = free or list(TIE_ORDER)

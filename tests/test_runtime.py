@@ -279,9 +279,9 @@ def test_fcl_objects_are_reused_from_frame_to_frame():
 
 
 def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
-    """near_mask (numpy separating axes on the grown ego box) against fcl's signed distance on
-    random oriented boxes: no pair closer than the margin is dropped, and none farther than the
-    grown box's corners (sqrt(2) x margin) is kept."""
+    """near_mask (the separating-axis gap, a lower bound of the distance) against fcl's signed
+    distance on random oriented boxes: no pair closer than the margin is dropped, and none
+    farther than sqrt(2) x the margin is kept."""
     from sparseworld.runtime.safety import box_object, near_mask, signed_distance
 
     rng = np.random.default_rng(0)
