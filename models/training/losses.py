@@ -39,7 +39,7 @@ class LossWeights:
     map_cls: float = 2.0
     future_plan_reg: float = 0.5
     future_plan_cls: float = 0.25
-    scl: float = 1.0
+    scl: float = 0.3
 
 
 def _mean(total: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
