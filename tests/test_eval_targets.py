@@ -41,3 +41,11 @@ def test_each_failure_is_reported_with_where_it_failed():
 def test_references_alone_have_no_targets():
     ref = {"forecast": _forecast(0.8), "motion": None, "planning": None}
     assert check_targets({"projection": ref, "copy-paste": ref}) == []
+
+
+def test_the_selected_plan_is_checked_too_when_reported():
+    plan = _plan(0.02, 0.03, 1.0, 1.0)
+    plan["selected"] = {"L2": {"avg": 0.9}, "collision_vad": {"avg": 0.01}, "collision_box": {"avg": 0.01}}
+    found = [t for t in check_targets(_methods(0.9, 0.15, plan)) if "plan" in t["target"]]
+    assert [t["passed"] for t in found] == [False, True]
+    assert "ATS-selected" in found[1]["target"] and "1.00% selected vs 2.00% base" in found[1]["detail"]

@@ -9,7 +9,8 @@ the references:
   every motion group;
 - ``planning``: its refined trajectory collides less than its base trajectory (the average
   over 1-3 s, VAD raster and oriented boxes) and its L2 is at most ``L2_ALLOWANCE`` times
-  the base's.
+  the base's; the same is checked for the plan Adaptive Trajectory Selection returns (the
+  SCL at inference), when the method reports one.
 
 Each target is a dict ``{"method", "target", "passed", "detail"}``; a target whose inputs
 are missing (no references, no base motion) is not listed.
@@ -33,8 +34,9 @@ def check_targets(methods: dict) -> list[dict]:
         if m.get("motion") and m.get("base_motion"):
             out.append(_motion(name, m["motion"], m["base_motion"]))
         plan = m.get("planning") or {}
-        if "base" in plan and "refined" in plan:
-            out.append(_planning(name, plan))
+        for cand in ("refined", "selected"):
+            if "base" in plan and cand in plan:
+                out.append(_planning(name, plan, cand))
     return out
 
 
@@ -66,13 +68,16 @@ def _motion(name: str, refined: dict, base: dict) -> dict:
             "passed": passed, "detail": "; ".join(parts)}
 
 
-def _planning(name: str, plan: dict) -> dict:
-    base, refined = plan["base"], plan["refined"]
-    cols = {p: (refined[p]["avg"], base[p]["avg"]) for p in ("collision_vad", "collision_box")}
-    l2_ratio = refined["L2"]["avg"] / max(base["L2"]["avg"], 1e-9)
+_PLAN_TARGETS = {"refined": "the planning refiner (trained with SCL)", "selected": "the ATS-selected plan (SCL at inference)"}
+
+
+def _planning(name: str, plan: dict, cand: str) -> dict:
+    base, other = plan["base"], plan[cand]
+    cols = {p: (other[p]["avg"], base[p]["avg"]) for p in ("collision_vad", "collision_box")}
+    l2_ratio = other["L2"]["avg"] / max(base["L2"]["avg"], 1e-9)
     passed = all(r < b for r, b in cols.values()) and l2_ratio <= L2_ALLOWANCE
-    detail = "; ".join(f"{p.split('_')[1]} collisions {100 * r:.2f}% refined vs {100 * b:.2f}% base"
+    detail = "; ".join(f"{p.split('_')[1]} collisions {100 * r:.2f}% {cand} vs {100 * b:.2f}% base"
                        for p, (r, b) in cols.items())
-    detail += f"; L2 {refined['L2']['avg']:.2f} m vs {base['L2']['avg']:.2f} m ({l2_ratio:.3f}x, at most {L2_ALLOWANCE}x)"
-    return {"method": name, "target": "the planning refiner (trained with SCL) collides less than the base "
-            "trajectory without raising L2 more than 5%", "passed": passed, "detail": detail}
+    detail += f"; L2 {other['L2']['avg']:.2f} m vs {base['L2']['avg']:.2f} m ({l2_ratio:.3f}x, at most {L2_ALLOWANCE}x)"
+    return {"method": name, "target": f"{_PLAN_TARGETS[cand]} collides less than the base trajectory without "
+            "raising L2 more than 5%", "passed": passed, "detail": detail}
