@@ -100,17 +100,18 @@ class FrameRing:
                 continue
             rel = relative_pose(pose, self.pose[i])  # cached frame in the current one
             idx, found = self._slot_index(i, track_id, map_points, map_mask, rel)
-            if idx is None:  # identity: plain copies (predicted frames)
+            past = self.past_feature[0, j]
+            if idx is None:  # identity (predicted frames): no gather
                 keep = self.mask[i].copy()
-                np.copyto(self.past_feature[0, j], self.feature[i])
+                source = self.feature[i]
                 anchors = self.agent_anchor[i]
                 idx = np.arange(self.cfg.num_instances)
             else:
                 keep = found & self.mask[i, idx]
-                np.take(self.feature[i], idx, axis=0, out=self.past_feature[0, j])
+                source = np.take(self.feature[i], idx, axis=0, out=past)
                 anchors = self.agent_anchor[i, idx[:a]]
+            np.multiply(source, keep[:, None], out=past)  # unkept tokens zeroed in the same pass
             self.aligned.append((i, idx, keep))
-            self.past_feature[0, j][~keep] = 0.0
             self.past_mask[0, j] = keep
             carried = transform_anchors(anchors, rel)
             carried[~keep[:a]] = 0.0
