@@ -27,6 +27,8 @@ MAP_MATCH_RADIUS = 2.0  # metres between centroids of a cached and a current map
 class FrameRing:
     """Storage of the last m frames (allocated once; a push overwrites the oldest)."""
 
+    identity = True  # slots associate to the current frame's by identity (see _slot_index)
+
     def __init__(self, cfg: ModelConfig):
         m, a, n, d = cfg.cache_frames, cfg.num_agents, cfg.num_instances, cfg.embed_dims
         self.cfg = cfg
@@ -38,6 +40,7 @@ class FrameRing:
         self.pose = np.zeros((m, 3))
         self.time = np.zeros(m)
         self.count = 0  # frames pushed since the last reset
+        self._fed = False  # past_feature / past_mask hold this ring's identity feeds (no push since)
         self.aligned: list = []  # set by feeds(): (ring index, slot index, kept) per stored entry
         # the stage inputs, batch of one, reused every frame
         self.past_feature = np.zeros((1, m, n, d), np.float32)
@@ -53,6 +56,7 @@ class FrameRing:
     def reset(self) -> None:
         self.mask[:] = False
         self.count = 0
+        self._fed = False
 
     def push(self, feature: np.ndarray, agent_anchor: np.ndarray, map_points: np.ndarray, mask: np.ndarray,
              track_id: np.ndarray, pose: np.ndarray, time: float) -> None:
@@ -66,6 +70,7 @@ class FrameRing:
         self.pose[i] = pose
         self.time[i] = time
         self.count += 1
+        self._fed = False
 
     def order(self) -> list[int | None]:
         """Ring indices oldest first, padded in front with None while fewer than m frames are stored."""
@@ -90,6 +95,7 @@ class FrameRing:
         """
         a = self.cfg.num_agents
         self.aligned = []
+        reuse = self._fed  # features and masks do not depend on the pose: unchanged since the last feeds
         for j, i in enumerate(self.order()):
             if i is None:
                 self.past_feature[0, j] = 0.0
@@ -103,14 +109,15 @@ class FrameRing:
             past = self.past_feature[0, j]
             if idx is None:  # identity (predicted frames): no gather
                 keep = self.mask[i].copy()
-                source = self.feature[i]
                 anchors = self.agent_anchor[i]
+                if not reuse:
+                    np.multiply(self.feature[i], keep[:, None], out=past)  # unkept tokens zeroed
                 idx = np.arange(self.cfg.num_instances)
             else:
                 keep = found & self.mask[i, idx]
-                source = np.take(self.feature[i], idx, axis=0, out=past)
+                np.take(self.feature[i], idx, axis=0, out=past)
+                np.multiply(past, keep[:, None], out=past)
                 anchors = self.agent_anchor[i, idx[:a]]
-            np.multiply(source, keep[:, None], out=past)  # unkept tokens zeroed in the same pass
             self.aligned.append((i, idx, keep))
             self.past_mask[0, j] = keep
             carried = transform_anchors(anchors, rel)
@@ -118,6 +125,7 @@ class FrameRing:
             self.past_agent_anchor[0, j] = carried
             self.past_time[0, j] = time - self.time[i]
             self.past_pose[0, j] = rel
+        self._fed = self.identity
         return {"past_feature": self.past_feature, "past_agent_anchor": self.past_agent_anchor,
                 "past_mask": self.past_mask, "past_time": self.past_time, "past_pose": self.past_pose}
 
@@ -128,6 +136,8 @@ class RolloutCache(FrameRing):
 
 class InstanceMemoryQueue(FrameRing):
     """Recorded frames: slots re-associated by track id (agents) and map centroid (map)."""
+
+    identity = False
 
     def _slot_index(self, i: int, track_id, map_points, map_mask, rel):
         a, m, n = self.cfg.num_agents, self.cfg.num_map, self.cfg.num_instances

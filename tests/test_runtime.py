@@ -300,3 +300,31 @@ def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
                 assert not near, (ego, agent, d, margin)
                 dropped += 1
     assert kept > 500 and dropped > 500  # both sides were exercised
+
+
+def test_rollout_cache_feeds_reuse_features_only_until_the_next_push():
+    """Two feeds without a push in between give the same features (the second skips the copy);
+    after a push or a reset the features follow the ring again."""
+    from sparseworld.runtime.imq import RolloutCache
+
+    cfg = get_config("tiny")
+    ring = RolloutCache(cfg)
+    n, a, m = cfg.num_instances, cfg.num_agents, cfg.num_map
+    rng = np.random.default_rng(0)
+
+    def push(value: float) -> None:
+        ring.push(np.full((n, cfg.embed_dims), value, np.float32), rng.normal(size=(a, 11)),
+                  rng.normal(size=(m, cfg.map_points, 2)), np.ones(n, bool), np.arange(a), np.zeros(3), value)
+
+    push(1.0)
+    first = ring.feeds(np.zeros(3), 1.5)["past_feature"].copy()
+    moved = ring.feeds(np.array([2.0, 0.0, 0.3]), 1.5)
+    np.testing.assert_array_equal(moved["past_feature"], first)
+    assert moved["past_pose"][0, -1, 0] != 0.0  # the pose-dependent inputs were recomputed
+    push(2.0)
+    after = ring.feeds(np.zeros(3), 2.5)["past_feature"]
+    assert after[0, -1, 0, 0] == 2.0 and after[0, -2, 0, 0] == 1.0
+    ring.reset()
+    push(3.0)
+    again = ring.feeds(np.zeros(3), 3.5)["past_feature"]
+    assert again[0, -1, 0, 0] == 3.0 and not again[0, :-1].any()
