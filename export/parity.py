@@ -88,13 +88,13 @@ def run_parity(reference: Runtime, candidate: Runtime, folders: list[Path], nois
     cfg = reference.cfg
     fcfg = cfg.frame_config(ground_truth=False)
     scenes = [load_scene(f) for d in folders for f in scene_files(d)]
+    steps = [keyframe_steps(s) for s in scenes]
     report = ParityReport()
-    total = sum(len(keyframe_steps(s)) for s in scenes)
-    with tqdm(total=total, desc="parity", unit="frame", disable=not progress, file=sys.stderr) as bar:
-        for scene in scenes:
+    with tqdm(total=sum(map(len, steps)), desc="parity", unit="frame", disable=not progress, file=sys.stderr) as bar:
+        for scene, scene_steps in zip(scenes, steps):
             reference.reset()
             candidate.reset()
-            for s in keyframe_steps(scene):
+            for s in scene_steps:
                 frame = build_frame(scene, int(s), fcfg, noise)
                 report.records.append(compare_step(reference.step(frame), candidate.step(frame), frame, int(s)))
                 bar.update()

@@ -18,7 +18,7 @@ from sparseworld.runtime.config import ModelConfig
 
 from .encoders import AgentAnchorEncoder, MapAnchorEncoder, ego_anchor
 from .gia import align_agents, align_map
-from .layers import FFN, AttentionBlock, FourierEmbed, mlp, slot_attention, slot_context
+from .layers import FFN, AttentionBlock, FourierEmbed, mlp, slot_attention, slot_context, zero_init
 
 
 class DecoderLayer(nn.Module):
@@ -33,8 +33,7 @@ class DecoderLayer(nn.Module):
 
 
 def _zero_last(head: nn.Sequential) -> nn.Sequential:
-    nn.init.zeros_(head[-1].weight)
-    nn.init.zeros_(head[-1].bias)
+    zero_init(head[-1])
     return head
 
 

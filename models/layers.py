@@ -67,6 +67,13 @@ class FFN(nn.Module):
         return x + self.net(x)
 
 
+def zero_init(layer: nn.Linear) -> nn.Linear:
+    """Zero a linear layer's weight and bias (a residual branch or head that starts silent)."""
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
 def mlp(in_dims: int, out_dims: int, hidden: int | None = None, layers: int = 2) -> nn.Sequential:
     """SparseDrive's linear-ReLU-LayerNorm stack, ending in a plain linear layer."""
     hidden = hidden or max(in_dims, out_dims)

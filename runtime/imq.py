@@ -41,6 +41,7 @@ class FrameRing:
         self.time = np.zeros(m)
         self.count = 0  # frames pushed since the last reset
         self._fed = False  # past_feature / past_mask hold this ring's identity feeds (no push since)
+        self._identity_index = np.arange(n)
         self.aligned: list = []  # set by feeds(): (ring index, slot index, kept) per stored entry
         # the stage inputs, batch of one, reused every frame
         self.past_feature = np.zeros((1, m, n, d), np.float32)
@@ -108,11 +109,11 @@ class FrameRing:
             idx, found = self._slot_index(i, track_id, map_points, map_mask, rel)
             past = self.past_feature[0, j]
             if idx is None:  # identity (predicted frames): no gather
-                keep = self.mask[i].copy()
+                keep = self.mask[i]
                 anchors = self.agent_anchor[i]
                 if not reuse:
                     np.multiply(self.feature[i], keep[:, None], out=past)  # unkept tokens zeroed
-                idx = np.arange(self.cfg.num_instances)
+                idx = self._identity_index
             else:
                 keep = found & self.mask[i, idx]
                 np.take(self.feature[i], idx, axis=0, out=past)

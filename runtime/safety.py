@@ -159,10 +159,6 @@ class Obstacles:
             obj = self._objects[(t, k)] = self._make(self.boxes[t, k])
         return obj
 
-    def separation(self, egos: np.ndarray) -> np.ndarray:
-        """:func:`separation` of ego boxes ``[C, P, 5]`` from these agents ``[C, P, K]``."""
-        return separation(egos, self.boxes)
-
     def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: list | None = None,
             sep: np.ndarray | None = None) -> np.ndarray:
         """Safety Adjustment Vectors ``[P, 2]`` of ego boxes ``[P, 5]`` (see the module docstring);

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .safety import THETA, BoxPool, Obstacles, ego_boxes, ego_objects_of, scl, trajectory_headings
+from .safety import THETA, BoxPool, Obstacles, ego_boxes, ego_objects_of, scl, separation, trajectory_headings
 
 CANDIDATES = ("base", "future", "refined")
 TIE_ORDER = ("refined", "base", "future")
@@ -77,7 +77,7 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
     egos = np.stack([ego_boxes(t, ego_size, center_offset) for t in trajs])  # [3, P, 5]
     objects = [ego_objects_of(e, pool) for e in egos]
     obstacles = [Obstacles(b, m, pool) for b, m in forecasts]
-    seps = [obs.separation(egos) for obs in obstacles]  # [3, P, K] per forecast, screens the fcl queries
+    seps = [separation(egos, obs.boxes) for obs in obstacles]  # [3, P, K] per forecast: screens fcl's queries
     steps = np.zeros(egos.shape[:2], bool)
     for obs, sep in zip(obstacles, seps):
         steps |= obs.collisions(egos, objects, sep)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from sparseworld.paths import shipped_checkpoint, shipped_scenes
@@ -42,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
 
     ckpt = args.checkpoint or shipped_checkpoint("small")
     candidate = Runtime.from_artifacts(args.artifacts)
-    exported_from = json.loads((args.artifacts / "manifest.json").read_text())["weights"].get("sha256")
+    exported_from = candidate.manifest.data["weights"].get("sha256")
     if exported_from != sha256_file(ckpt):
         raise ArtifactError(str(args.artifacts / "manifest.json"), "weights.sha256",
                             f"the artifacts were not exported from {ckpt}; pass --checkpoint with their checkpoint")

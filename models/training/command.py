@@ -8,6 +8,8 @@ from pathlib import Path
 
 from sparseworld.paths import shipped_scenes
 
+from . import schedule
+
 # The training scenes of the shipped small model (nuScenes-mini: one or two scenes per map;
 # the other five stay out of training for evaluation).
 NUSCENES_TRAIN = ("scene-0061", "scene-0103", "scene-0655", "scene-0796", "scene-1077")
@@ -77,12 +79,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     s = p.add_argument_group("schedule")
     s.add_argument("--stages", nargs="+", type=int, default=[1, 2, 3], choices=(1, 2, 3),
                    help="stages to run, in order (default 1 2 3)")
-    s.add_argument("--steps", nargs=3, type=int, default=[2500, 700, 900], metavar=("S1", "S2", "S3"),
-                   help="optimizer steps of stages 1, 2, 3 (default 2500 700 900)")
-    s.add_argument("--batch", nargs="+", type=int, default=[16, 8, 8], metavar="B",
-                   help="rows per process and step: one value, or one per stage (default 16 8 8)")
-    s.add_argument("--lr", nargs="+", type=float, default=[4e-4, 3e-4, 3e-4], metavar="LR",
-                   help="peak learning rate: one value, or one per stage (default 4e-4 3e-4 3e-4)")
+    s.add_argument("--steps", nargs=3, type=int, default=list(schedule.STEPS), metavar=("S1", "S2", "S3"),
+                   help=f"optimizer steps of stages 1, 2, 3 (default {_listed(schedule.STEPS)})")
+    s.add_argument("--batch", nargs="+", type=int, default=list(schedule.BATCH), metavar="B",
+                   help=f"rows per process and step: one value, or one per stage (default {_listed(schedule.BATCH)})")
+    s.add_argument("--lr", nargs="+", type=float, default=list(schedule.LR), metavar="LR",
+                   help=f"peak learning rate: one value, or one per stage (default {_listed(schedule.LR)})")
     s.add_argument("--weight-decay", type=float, default=1e-3, help="AdamW weight decay (default 1e-3)")
     s.add_argument("--clip", type=float, default=10.0, help="gradient norm clip (default 10)")
     s.add_argument("--warmup", type=int, default=50, help="linear warm-up steps of each stage (default 50)")
@@ -109,6 +111,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
     return p
+
+
+def _listed(values: tuple) -> str:
+    return " ".join(f"{v:g}" for v in values)
 
 
 def _per_stage(values: list, name: str) -> tuple:

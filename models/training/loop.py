@@ -55,9 +55,10 @@ from sparseworld.runtime.imq import InstanceMemoryQueue, RolloutCache, seed_roll
 from sparseworld.runtime.rollout import MAX_FRAME_GAP, ego_motion, next_ego_status
 
 from ..checkpoint import load_checkpoint, save_checkpoint
-from ..layers import FFN, AttentionBlock
+from ..layers import FFN, AttentionBlock, zero_init
 from ..stages import build_stages
 from . import losses as L
+from . import schedule
 from .anchors import fit_anchors, set_anchors
 from .data import INPUT_FIELDS, DataConfig, SequenceKey, SequenceStore, collate, discover, length, record_at, \
     sequence_keys
@@ -78,9 +79,9 @@ class TrainConfig:
     data: tuple[str, ...] = ()  # folders or files, each optionally suffixed @offsets (e.g. out/sumo@0,2)
     val: tuple[str, ...] = ()  # validation scenes (model selection); never trained on
     stages: tuple[int, ...] = (1, 2, 3)
-    steps: tuple[int, int, int] = (2500, 700, 900)
-    batch: tuple[int, int, int] = (16, 8, 8)  # rows per process and step
-    lr: tuple[float, float, float] = (4e-4, 3e-4, 3e-4)
+    steps: tuple[int, int, int] = schedule.STEPS
+    batch: tuple[int, int, int] = schedule.BATCH  # rows per process and step
+    lr: tuple[float, float, float] = schedule.LR
     weight_decay: float = 1e-3
     warmup: int = 50
     clip: float = 10.0
@@ -474,11 +475,9 @@ def zero_residuals(module: nn.Module) -> None:
     """Zero the last projection of every residual branch: the module starts as the identity."""
     for m in module.modules():
         if isinstance(m, AttentionBlock):
-            nn.init.zeros_(m.attn.out.weight)
-            nn.init.zeros_(m.attn.out.bias)
+            zero_init(m.attn.out)
         elif isinstance(m, FFN):
-            nn.init.zeros_(m.net[-1].weight)
-            nn.init.zeros_(m.net[-1].bias)
+            zero_init(m.net[-1])
 
 
 def _copy(dst: nn.Module, src: nn.Module) -> None:

@@ -29,7 +29,8 @@ def write_report(results: dict, out: Path) -> list[Path]:
     """Write metrics.json, report.md and the PNG into ``out`` (created); return their paths."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "metrics.json", out / "report.md", out / PLOT_NAME]
-    paths[0].write_text(json.dumps({**results, "targets": check_targets(results["methods"])}, indent=2) + "\n")
+    results = {**results, "targets": check_targets(results["methods"])}
+    paths[0].write_text(json.dumps(results, indent=2) + "\n")
     paths[1].write_text(markdown(results))
     plot_horizons(results, paths[2])
     return paths
@@ -42,7 +43,7 @@ def markdown(results: dict) -> str:
              f"{len(setup['scenes'])} scenes ({', '.join(setup['scenes'])}), {setup['frames']} keyframes, "
              f"predictor inputs: {noise}, ground truth: exact; {setup['seconds']:.1f} s.", ""]
     horizons = [f"{t:.1f} s" for t in setup["horizons"]]
-    lines += _targets_section(methods)
+    lines += _targets_section(results.get("targets") or check_targets(methods))
     lines += _forecast_section(methods, horizons)
     lines += _motion_section(methods)
     lines += _planning_section(methods)
@@ -75,8 +76,7 @@ def _forecast_section(methods: dict, horizons: list[str]) -> list[str]:
     return lines
 
 
-def _targets_section(methods: dict) -> list[str]:
-    found = check_targets(methods)
+def _targets_section(found: list[dict]) -> list[str]:
     if not found:
         return []
     lines = ["## Targets", "", "| method | target | passed | detail |", "|---|---|---|---|"]
