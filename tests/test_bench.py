@@ -52,3 +52,12 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     assert report["matmul_peak_gflops"]["ort_fp32"] > 0 and report["machine"]["cores"] >= 1
     md = (out / "bench.md").read_text()
     assert "| method | representation | IM (MB) | IPT (ms) | IGT (ms) |" in md and "## Targets" in md
+
+
+def test_the_attention_probe_times_kernels_that_agree_with_numpy():
+    from sparseworld.bench.attention import probe
+
+    found = probe(tokens=48, heads=2, head_dims=8, threads=1, repeats=1)
+    assert set(found) == {"torch-sdpa", "ort-attention", "ort-mha-masked", "ort-mha-unmasked"}
+    for name, r in found.items():
+        assert r["ms"] > 0 and r["max_err"] < 1e-5, name
