@@ -3,8 +3,10 @@
 Times one ``[1, H, N, Dh]`` self-attention with a key mask (the dreamer's shape: 1,001
 tokens, 8 heads of 32) four ways, each checked against numpy for the same output:
 
-- ``ort-attention``: onnxruntime running the opset-23 ``Attention`` node that the exporter
-  writes for ``scaled_dot_product_attention`` (what the runtime's graphs contain);
+- ``ort-attention``: onnxruntime running the one opset-23 ``Attention`` node that the exporter
+  writes for ``scaled_dot_product_attention``;
+- ``ort-attention-blocked``: the same in query blocks (``models.layers.masked_attention``,
+  what the runtime's graphs contain);
 - ``torch-sdpa``: PyTorch's fused CPU kernel;
 - ``ort-mha-masked`` / ``ort-mha-unmasked``: onnxruntime's ``com.microsoft.MultiHeadAttention``
   with the key mask as ``key_padding_mask``, and without any mask (not what the model
@@ -55,18 +57,19 @@ def _mha_model(b: int, n: int, d: int, heads: int, masked: bool):
 
 
 def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int = 2, repeats: int = 10,
-          seed: int = 0) -> dict[str, dict[str, float]]:
-    """``{kernel: {"ms": median, "max_err": vs numpy}}`` for one masked self-attention."""
+          seed: int = 0, kept: float = 0.1) -> dict[str, dict[str, float]]:
+    """``{kernel: {"ms": median, "max_err": vs numpy}}`` for one masked self-attention whose keys
+    are kept with probability ``kept`` (the benchmark scene occupies about 10% of the slots)."""
     import onnxruntime as ort
     import torch
     import torch.nn.functional as F
 
-    from sparseworld.models.layers import key_bias
+    from sparseworld.models.layers import key_bias, masked_attention
     from sparseworld.runtime.sessions import session_options
 
     rng = np.random.default_rng(seed)
     q, k, v = (rng.standard_normal((1, heads, tokens, head_dims)).astype(np.float32) for _ in range(3))
-    keep = rng.random((1, tokens)) < 0.8
+    keep = rng.random((1, tokens)) < kept
     keep[:, 0] = True
     ref = _reference(q, k, v, keep)
     torch.set_num_threads(threads)
@@ -81,22 +84,26 @@ def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int 
         out["torch-sdpa"] = {"ms": _median_ms(lambda: sdpa(tq, tk, tv, tkeep), repeats),
                              "max_err": float(np.abs(got - ref).max())}
 
-    class Sdpa(torch.nn.Module):
+    class Graph(torch.nn.Module):
+        def __init__(self, fn):
+            super().__init__()
+            self.fn = fn
+
         def forward(self, q_, k_, v_, keep_):
-            return sdpa(q_, k_, v_, keep_)
+            return self.fn(q_, k_, v_, keep_)
 
     opts = session_options(threads)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "attention.onnx"
-        from sparseworld.export.onnx_export import DEFAULT_OPSET, quiet_logs
-        with contextlib.redirect_stdout(io.StringIO()), quiet_logs("torch.onnx", "onnxscript"):
-            torch.onnx.export(Sdpa(), (tq, tk, tv, tkeep), str(path), dynamo=True, opset_version=DEFAULT_OPSET,
-                              verbose=False)
-        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    from sparseworld.export.onnx_export import DEFAULT_OPSET, quiet_logs
+    for name, fn in (("ort-attention", sdpa), ("ort-attention-blocked", masked_attention)):
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "attention.onnx"
+            with contextlib.redirect_stdout(io.StringIO()), quiet_logs("torch.onnx", "onnxscript"):
+                torch.onnx.export(Graph(fn), (tq, tk, tv, tkeep), str(path), dynamo=True,
+                                  opset_version=DEFAULT_OPSET, verbose=False)
+            sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         feeds = dict(zip([i.name for i in sess.get_inputs()], (q, k, v, keep)))
         got = sess.run(None, feeds)[0]
-        out["ort-attention"] = {"ms": _median_ms(lambda: sess.run(None, feeds), repeats),
-                                "max_err": float(np.abs(got - ref).max())}
+        out[name] = {"ms": _median_ms(lambda: sess.run(None, feeds), repeats), "max_err": float(np.abs(got - ref).max())}
 
     packed = [x.transpose(0, 2, 1, 3).reshape(1, tokens, heads * head_dims) for x in (q, k, v)]
     for name, masked in (("ort-mha-masked", True), ("ort-mha-unmasked", False)):
@@ -149,11 +156,13 @@ def main() -> None:
     p.add_argument("--tokens", type=int, default=1001)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--kept", type=float, default=0.1, help="share of unmasked keys (default: 0.1, as in the bench scene)")
     p.add_argument("--artifacts", type=Path, default=None, help="also profile DIR/dreamer_step.onnx")
     a = p.parse_args()
-    print(f"masked self-attention, 1 x 8 heads x {a.tokens} tokens x 32, {a.threads} threads (median ms):")
-    for name, r in probe(a.tokens, threads=a.threads, repeats=a.repeats).items():
-        print(f"  {name:17s} {r['ms']:8.2f} ms   max error vs numpy {r['max_err']:.1e}")
+    print(f"masked self-attention, 1 x 8 heads x {a.tokens} tokens x 32, {a.kept:.0%} of the keys kept, "
+          f"{a.threads} threads (median ms):")
+    for name, r in probe(a.tokens, threads=a.threads, repeats=a.repeats, kept=a.kept).items():
+        print(f"  {name:21s} {r['ms']:8.2f} ms   max error vs numpy {r['max_err']:.1e}")
     if a.artifacts:
         print(f"{a.artifacts / 'dreamer_step.onnx'}: kernel time per operator type")
         for op, share in list(profile_graph(a.artifacts / "dreamer_step.onnx", a.threads).items())[:6]:

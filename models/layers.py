@@ -14,6 +14,11 @@ import torch.nn.functional as F
 from torch import nn
 
 MASKED = -1e9  # additive attention bias of a masked key
+# Exported graphs split an attention over more than 2 * QUERY_BLOCK queries into blocks of
+# QUERY_BLOCK query rows: onnxruntime's Attention kernel holds every head's full score matrix,
+# and in blocks it runs about 2x faster with a fraction of the memory at 1,001 tokens
+# (``python -m sparseworld.bench.attention``). PyTorch's fused kernel is not blocked.
+QUERY_BLOCK = 256
 
 
 def key_bias(mask: torch.Tensor, queries: int) -> torch.Tensor:
@@ -22,6 +27,16 @@ def key_bias(mask: torch.Tensor, queries: int) -> torch.Tensor:
     Expanded over the queries because onnxruntime's ``Attention`` op does not broadcast them.
     """
     return torch.where(mask, 0.0, MASKED)[:, None, None, :].expand(-1, 1, queries, -1)
+
+
+def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+    """Scaled dot-product attention of ``[B, H, Lq, Dh]`` queries over keys kept by ``key_mask [B, Lk]``;
+    in query blocks when exporting (see ``QUERY_BLOCK``)."""
+    lq = q.shape[2]
+    if torch.onnx.is_in_onnx_export() and lq > 2 * QUERY_BLOCK:
+        return torch.cat([F.scaled_dot_product_attention(qb, k, v, attn_mask=key_bias(key_mask, qb.shape[2]))
+                          for qb in q.split(QUERY_BLOCK, dim=2)], 2)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias(key_mask, lq))
 
 
 class Attention(nn.Module):
@@ -39,7 +54,7 @@ class Attention(nn.Module):
         q = self.q(query).reshape(b, lq, h, d // h).transpose(1, 2)  # [B, H, Lq, Dh]
         k = self.k(key).reshape(b, lk, h, d // h).transpose(1, 2)  # [B, H, Lk, Dh]
         v = self.v(value).reshape(b, lk, h, d // h).transpose(1, 2)
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias(key_mask, lq))  # [B, H, Lq, Dh]
+        o = masked_attention(q, k, v, key_mask)  # [B, H, Lq, Dh]
         return self.out(o.transpose(1, 2).reshape(b, lq, d))
 
 

@@ -1,17 +1,19 @@
-"""The Instance Memory Queue: a preallocated ring buffer of the last m frames' instances.
+"""The Instance Memory Queue and the rollout cache: preallocated rings of the last m frames.
 
-Each entry holds one frame: instance features ``[N, D]`` (agents, map, ego), agent anchors
-and map polylines in that frame's own ego frame (float64), the token mask, agent track
-ids, the frame's ego pose (float64, map frame) and its time. :meth:`feeds` turns the
-buffer into the ``past_*`` inputs of a stage for a given current frame, oldest first:
+:class:`InstanceMemoryQueue` holds recorded frames: instance features ``[N, D]`` (agents,
+map, ego), agent anchors and map polylines in that frame's own ego frame (float64), the
+token mask, agent track ids, the frame's ego pose (float64, map frame) and its time.
+:meth:`InstanceMemoryQueue.feeds` turns it into the ``past_*`` inputs of a stage for a given
+current frame, oldest first:
 
 - cached agent anchors are carried into the current ego frame in float64;
 - slots are re-associated to the current frame's slots: agents by track id, map elements
   by mutual-nearest centroid within ``MAP_MATCH_RADIUS`` after carrying them over, the ego
   token to the ego token. Unmatched or empty entries are masked.
 
-:class:`RolloutCache` is the same ring for predicted frames, whose slots are aligned with
-the frame the rollout started from, so its association is the identity.
+:class:`RolloutCache` holds the predicted frames of one rollout, slot-aligned with the
+frame the rollout started from (so its association is the identity); its features and
+masks are handed to the stages as views, without a copy.
 """
 from __future__ import annotations
 
@@ -24,10 +26,16 @@ from .spec import AGENT_ANCHOR_DIM
 MAP_MATCH_RADIUS = 2.0  # metres between centroids of a cached and a current map element
 
 
-class FrameRing:
-    """Storage of the last m frames (allocated once; a push overwrites the oldest)."""
+def _past_buffers(cfg: ModelConfig) -> dict[str, np.ndarray]:
+    """The pose-dependent ``past_*`` stage inputs (batch of one), allocated once."""
+    m, a = cfg.cache_frames, cfg.num_agents
+    return {"past_agent_anchor": np.zeros((1, m, a, AGENT_ANCHOR_DIM), np.float32),
+            "past_time": np.zeros((1, m), np.float32), "past_pose": np.zeros((1, m, 3), np.float32)}
 
-    identity = True  # slots associate to the current frame's by identity (see _slot_index)
+
+class InstanceMemoryQueue:
+    """Recorded frames (allocated once; a push overwrites the oldest), re-associated by track id
+    (agents) and map centroid (map)."""
 
     def __init__(self, cfg: ModelConfig):
         m, a, n, d = cfg.cache_frames, cfg.num_agents, cfg.num_instances, cfg.embed_dims
@@ -40,15 +48,11 @@ class FrameRing:
         self.pose = np.zeros((m, 3))
         self.time = np.zeros(m)
         self.count = 0  # frames pushed since the last reset
-        self._fed = False  # past_feature / past_mask hold this ring's identity feeds (no push since)
-        self._identity_index = np.arange(n)
-        self.aligned: list = []  # set by feeds(): (ring index, slot index, kept) per stored entry
+        self.aligned: list = []  # set by feeds(): (window index, ring index, slot index) per stored entry
         # the stage inputs, batch of one, reused every frame
         self.past_feature = np.zeros((1, m, n, d), np.float32)
-        self.past_agent_anchor = np.zeros((1, m, a, AGENT_ANCHOR_DIM), np.float32)
         self.past_mask = np.zeros((1, m, n), bool)
-        self.past_time = np.zeros((1, m), np.float32)
-        self.past_pose = np.zeros((1, m, 3), np.float32)
+        self.past = {"past_feature": self.past_feature, "past_mask": self.past_mask, **_past_buffers(cfg)}
 
     @property
     def capacity(self) -> int:
@@ -57,7 +61,6 @@ class FrameRing:
     def reset(self) -> None:
         self.mask[:] = False
         self.count = 0
-        self._fed = False
 
     def push(self, feature: np.ndarray, agent_anchor: np.ndarray, map_points: np.ndarray, mask: np.ndarray,
              track_id: np.ndarray, pose: np.ndarray, time: float) -> None:
@@ -71,7 +74,6 @@ class FrameRing:
         self.pose[i] = pose
         self.time[i] = time
         self.count += 1
-        self._fed = False
 
     def order(self) -> list[int | None]:
         """Ring indices oldest first, padded in front with None while fewer than m frames are stored."""
@@ -79,68 +81,9 @@ class FrameRing:
         stored = [(self.count - k + j) % m for j in range(k)]
         return [None] * (m - k) + stored
 
-    def newest(self) -> int:
-        return (self.count - 1) % self.capacity
-
     def _slot_index(self, i: int, track_id, map_points, map_mask, rel):
         """For each current slot: the cached slot of entry i (``rel``: its pose in the current
-        frame) and whether one was found; None: the identity, every slot found."""
-        return None, None
-
-    def feeds(self, pose: np.ndarray, time: float, track_id: np.ndarray | None = None,
-              map_points: np.ndarray | None = None, map_mask: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """The ``past_*`` inputs for a current frame at ``pose`` / ``time`` (buffers reused).
-
-        ``track_id [A]``, ``map_points [M, Q, 2]`` and ``map_mask [M]`` of the current frame
-        drive the re-association (unused by the identity association of predicted frames).
-        """
-        a = self.cfg.num_agents
-        self.aligned = []
-        reuse = self._fed  # features and masks do not depend on the pose: unchanged since the last feeds
-        for j, i in enumerate(self.order()):
-            if i is None:
-                self.past_feature[0, j] = 0.0
-                self.past_agent_anchor[0, j] = 0.0
-                self.past_mask[0, j] = False
-                self.past_time[0, j] = 0.0
-                self.past_pose[0, j] = 0.0
-                continue
-            rel = relative_pose(pose, self.pose[i])  # cached frame in the current one
-            idx, found = self._slot_index(i, track_id, map_points, map_mask, rel)
-            past = self.past_feature[0, j]
-            if idx is None:  # identity (predicted frames): no gather
-                keep = self.mask[i]
-                anchors = self.agent_anchor[i]
-                if not reuse:
-                    np.multiply(self.feature[i], keep[:, None], out=past)  # unkept tokens zeroed
-                idx = self._identity_index
-            else:
-                keep = found & self.mask[i, idx]
-                np.take(self.feature[i], idx, axis=0, out=past)
-                np.multiply(past, keep[:, None], out=past)
-                anchors = self.agent_anchor[i, idx[:a]]
-            self.aligned.append((i, idx, keep))
-            self.past_mask[0, j] = keep
-            carried = transform_anchors(anchors, rel)
-            carried[~keep[:a]] = 0.0
-            self.past_agent_anchor[0, j] = carried
-            self.past_time[0, j] = time - self.time[i]
-            self.past_pose[0, j] = rel
-        self._fed = self.identity
-        return {"past_feature": self.past_feature, "past_agent_anchor": self.past_agent_anchor,
-                "past_mask": self.past_mask, "past_time": self.past_time, "past_pose": self.past_pose}
-
-
-class RolloutCache(FrameRing):
-    """Predicted frames, slot-aligned with the frame the rollout started from (identity association)."""
-
-
-class InstanceMemoryQueue(FrameRing):
-    """Recorded frames: slots re-associated by track id (agents) and map centroid (map)."""
-
-    identity = False
-
-    def _slot_index(self, i: int, track_id, map_points, map_mask, rel):
+        frame) and whether one was found."""
         a, m, n = self.cfg.num_agents, self.cfg.num_map, self.cfg.num_instances
         carried_map = to_parent(self.map_points[i], rel)  # [M, Q, 2]
         idx = np.arange(n)
@@ -164,16 +107,114 @@ class InstanceMemoryQueue(FrameRing):
         idx[a:a + m] = np.where(found[a:a + m], a + near, a)
         return idx, found
 
+    def feeds(self, pose: np.ndarray, time: float, track_id: np.ndarray, map_points: np.ndarray,
+              map_mask: np.ndarray) -> dict[str, np.ndarray]:
+        """The ``past_*`` inputs for a current frame at ``pose`` / ``time`` (buffers reused).
 
-def seed_rollout(history: FrameRing, rollout: RolloutCache) -> None:
-    """Start a rollout cache from the history as last re-associated by ``history.feeds``.
+        ``track_id [A]``, ``map_points [M, Q, 2]`` and ``map_mask [M]`` of the current frame
+        drive the re-association.
+        """
+        a = self.cfg.num_agents
+        past = self.past
+        self.aligned = []
+        for j, i in enumerate(self.order()):
+            if i is None:
+                for buf in past.values():
+                    buf[0, j] = 0
+                continue
+            rel = relative_pose(pose, self.pose[i])  # cached frame in the current one
+            idx, found = self._slot_index(i, track_id, map_points, map_mask, rel)
+            keep = found & self.mask[i, idx]
+            feature = self.past_feature[0, j]
+            np.take(self.feature[i], idx, axis=0, out=feature)
+            feature[~keep] = 0.0
+            self.aligned.append((j, i, idx))
+            self.past_mask[0, j] = keep
+            carried = transform_anchors(self.agent_anchor[i, idx[:a]], rel)
+            carried[~keep[:a]] = 0.0
+            past["past_agent_anchor"][0, j] = carried
+            past["past_time"][0, j] = time - self.time[i]
+            past["past_pose"][0, j] = rel
+        return past
 
-    Entries are copied in the current frame's slot order (each in its own ego frame), so
-    that every later association inside the rollout is the identity.
+
+class RolloutCache:
+    """The predicted frames of one rollout, slot-aligned with the frame it started from.
+
+    Features and masks are stored twice over (entry k at ``k mod m`` and ``k mod m + m``), so
+    the last m entries oldest first are always one contiguous slice: :meth:`feeds` hands the
+    stages views of it, no copy (valid until the next push). Features of masked tokens are
+    zeroed when stored. Entries that are not frames (padding of a short history) are masked,
+    with zero features, time, pose and anchors.
     """
-    a, m = history.cfg.num_agents, history.cfg.num_map
-    rollout.reset()
-    for i, idx, keep in history.aligned:
-        rollout.push(history.feature[i][idx], history.agent_anchor[i][idx[:a]],
-                     history.map_points[i][idx[a:a + m] - a], keep, history.track_id[i][idx[:a]],
-                     history.pose[i], history.time[i])
+
+    def __init__(self, cfg: ModelConfig):
+        m, a, n, d = cfg.cache_frames, cfg.num_agents, cfg.num_instances, cfg.embed_dims
+        self.cfg = cfg
+        self.feature = np.zeros((1, 2 * m, n, d), np.float32)
+        self.mask = np.zeros((1, 2 * m, n), bool)
+        self.agent_anchor = np.zeros((m, a, AGENT_ANCHOR_DIM))
+        self.pose = np.zeros((m, 3))
+        self.time = np.zeros(m)
+        self.present = np.zeros(m, bool)  # the entry holds a frame
+        self.count = 0
+        self.past = _past_buffers(cfg)
+
+    @property
+    def capacity(self) -> int:
+        return self.agent_anchor.shape[0]
+
+    def reset(self) -> None:
+        self.feature[:] = 0.0
+        self.mask[:] = False
+        self.present[:] = False
+        self.count = 0
+
+    def seed(self, history: InstanceMemoryQueue) -> None:
+        """Start from the history as last re-associated by ``history.feeds``: its m entries, in the
+        current frame's slot order (features and masks as fed, anchors in their own ego frames)."""
+        m, a = self.capacity, self.cfg.num_agents
+        # the first copy only: a position of the second is read only after a push wrote it
+        self.feature[0, :m] = history.past_feature[0]
+        self.mask[0, :m] = history.past_mask[0]
+        self.present[:] = False
+        for j, i, idx in history.aligned:
+            self.agent_anchor[j] = history.agent_anchor[i, idx[:a]]
+            self.pose[j], self.time[j], self.present[j] = history.pose[i], history.time[i], True
+        self.count = m
+
+    def push(self, feature: np.ndarray, agent_anchor: np.ndarray, mask: np.ndarray, pose: np.ndarray,
+             time: float) -> None:
+        """Store one predicted frame: features ``[N, D]``, anchors ``[A, 11]`` in its own ego frame."""
+        m = self.capacity
+        p = self.count % m
+        np.multiply(feature, mask[:, None].astype(np.float32), out=self.feature[0, p])
+        self.feature[0, p + m] = self.feature[0, p]
+        self.mask[0, p] = self.mask[0, p + m] = mask
+        self.agent_anchor[p], self.pose[p], self.time[p], self.present[p] = agent_anchor, pose, time, True
+        self.count += 1
+
+    def feeds(self, pose: np.ndarray, time: float, anchors: bool = True) -> dict[str, np.ndarray]:
+        """The ``past_*`` inputs for the step at ``pose`` / ``time``; ``anchors=False`` skips
+        ``past_agent_anchor`` (the dreamer does not take it)."""
+        m, a = self.capacity, self.cfg.num_agents
+        s = self.count % m
+        past = self.past
+        for j in range(m):
+            p = (s + j) % m
+            if not self.present[p]:
+                for buf in past.values():
+                    buf[0, j] = 0
+                continue
+            rel = relative_pose(pose, self.pose[p])
+            past["past_time"][0, j] = time - self.time[p]
+            past["past_pose"][0, j] = rel
+            if anchors:
+                carried = transform_anchors(self.agent_anchor[p], rel)
+                carried[~self.mask[0, p, :a]] = 0.0
+                past["past_agent_anchor"][0, j] = carried
+        out = {"past_feature": self.feature[:, s:s + m], "past_mask": self.mask[:, s:s + m],
+               "past_time": past["past_time"], "past_pose": past["past_pose"]}
+        if anchors:
+            out["past_agent_anchor"] = past["past_agent_anchor"]
+        return out

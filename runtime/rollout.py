@@ -31,7 +31,7 @@ from .errors import FrameError
 from .feeds import ego_status, frame_feeds
 from .frames import Frame
 from .geometry import compose_pose, relative_pose, rotate, to_parent, transform_anchors
-from .imq import InstanceMemoryQueue, RolloutCache, seed_rollout
+from .imq import InstanceMemoryQueue, RolloutCache
 
 # A frame arriving later than this after the previous one starts a new scene (cache reset).
 MAX_FRAME_GAP = 1.0  # seconds (two keyframes)
@@ -137,7 +137,7 @@ class Pipeline:
         token_mask = np.concatenate([frame.agents.mask, frame.map.mask, [True]])
         features = np.concatenate([base["planner_agent_feature"][0], base["planner_map_feature"][0],
                                    base["planner_ego_feature"]], axis=0)
-        seed_rollout(self.history, self.rollout)
+        self.rollout.seed(self.history)
         self.history.push(features, frame.agents.anchors, map_points, token_mask, frame.agents.track_id, pose, now)
         self.last_time = now
 
@@ -153,12 +153,11 @@ class Pipeline:
         rollout_start = time.perf_counter()
         for _ in range(cfg.future_steps):
             motion = ego_motion(action[0], cfg)
-            past = self.rollout.feeds(step_pose, step_time)
+            past = self.rollout.feeds(step_pose, step_time, anchors=False)
             dream = self._run("dreamer_step", {**state, "action": action,
                                                "ego_motion": motion[None].astype(np.float32), **past}, timings)
-            self.rollout.push(step_features, state["agent_anchor"][0].astype(np.float64),
-                              state["map_anchor"][0].reshape(m, -1, 2).astype(np.float64), token_mask,
-                              frame.agents.track_id, step_pose, step_time)
+            self.rollout.push(step_features, state["agent_anchor"][0].astype(np.float64), token_mask, step_pose,
+                              step_time)
             step_pose, step_time = compose_pose(step_pose, motion), step_time + cfg.dt
             status = next_ego_status(action[0], motion, status[0], cfg)[None]
             state = {"agent_anchor": dream["next_agent_anchor"], "agent_feature": dream["next_agent_feature"],

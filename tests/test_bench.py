@@ -56,8 +56,9 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
 
 def test_the_attention_probe_times_kernels_that_agree_with_numpy():
     from sparseworld.bench.attention import probe
+    from sparseworld.models.layers import QUERY_BLOCK
 
-    found = probe(tokens=48, heads=2, head_dims=8, threads=1, repeats=1)
-    assert set(found) == {"torch-sdpa", "ort-attention", "ort-mha-masked", "ort-mha-unmasked"}
+    found = probe(tokens=2 * QUERY_BLOCK + 9, heads=2, head_dims=8, threads=1, repeats=1)  # blocked: 3 blocks
+    assert set(found) == {"torch-sdpa", "ort-attention", "ort-attention-blocked", "ort-mha-masked", "ort-mha-unmasked"}
     for name, r in found.items():
         assert r["ms"] > 0 and r["max_err"] < 1e-5, name

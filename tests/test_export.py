@@ -168,3 +168,34 @@ def test_broken_artifacts_are_refused_naming_file_and_field(exported, tmp_path, 
     (dst / MANIFEST).write_text(json.dumps(data))
     with pytest.raises(ArtifactError, match=match):
         OrtRunner(load_manifest(dst))
+
+
+def test_long_attention_is_exported_in_query_blocks_with_the_same_output(tmp_path):
+    """Over 2 * QUERY_BLOCK queries the graph holds one Attention node per block; PyTorch runs
+    one fused call; both give the same output."""
+    import contextlib
+    import io
+
+    import onnx
+    import onnxruntime as ort
+    import torch
+
+    from sparseworld.export.onnx_export import DEFAULT_OPSET, quiet_logs
+    from sparseworld.models.layers import QUERY_BLOCK, Attention
+    from sparseworld.runtime.sessions import session_options
+
+    torch.manual_seed(0)
+    attn = Attention(16, 2).eval()
+    n = 2 * QUERY_BLOCK + 9
+    x = torch.randn(1, n, 16)
+    keep = torch.rand(1, n) < 0.2
+    keep[:, 0] = True
+    path = tmp_path / "attention.onnx"
+    with contextlib.redirect_stdout(io.StringIO()), quiet_logs("torch.onnx", "onnxscript"):
+        torch.onnx.export(attn, (x, x, x, keep), str(path), dynamo=True, opset_version=DEFAULT_OPSET, verbose=False)
+    assert sum(node.op_type == "Attention" for node in onnx.load(str(path)).graph.node) == 3
+    sess = ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
+    got = sess.run(None, dict(zip([i.name for i in sess.get_inputs()], (x.numpy(), x.numpy(), x.numpy(),
+                                                                       keep.numpy()))))[0]
+    with torch.no_grad():
+        np.testing.assert_allclose(got, attn(x, x, x, keep).numpy(), atol=1e-5)

@@ -302,29 +302,50 @@ def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
     assert kept > 500 and dropped > 500  # both sides were exercised
 
 
-def test_rollout_cache_feeds_reuse_features_only_until_the_next_push():
-    """Two feeds without a push in between give the same features (the second skips the copy);
-    after a push or a reset the features follow the ring again."""
+@pytest.mark.parametrize("pushes", [1, CFG.cache_frames, CFG.cache_frames + 3])
+def test_rollout_cache_hands_out_the_last_frames_oldest_first_without_a_copy(pushes):
+    """Views of one contiguous slice, oldest first, empty entries in front (masked, zero time and
+    pose), masked tokens' features zeroed; anchors carried into the step's frame."""
     from sparseworld.runtime.imq import RolloutCache
 
-    cfg = get_config("tiny")
-    ring = RolloutCache(cfg)
-    n, a, m = cfg.num_instances, cfg.num_agents, cfg.num_map
-    rng = np.random.default_rng(0)
-
-    def push(value: float) -> None:
-        ring.push(np.full((n, cfg.embed_dims), value, np.float32), rng.normal(size=(a, 11)),
-                  rng.normal(size=(m, cfg.map_points, 2)), np.ones(n, bool), np.arange(a), np.zeros(3), value)
-
-    push(1.0)
-    first = ring.feeds(np.zeros(3), 1.5)["past_feature"].copy()
-    moved = ring.feeds(np.array([2.0, 0.0, 0.3]), 1.5)
-    np.testing.assert_array_equal(moved["past_feature"], first)
-    assert moved["past_pose"][0, -1, 0] != 0.0  # the pose-dependent inputs were recomputed
-    push(2.0)
-    after = ring.feeds(np.zeros(3), 2.5)["past_feature"]
-    assert after[0, -1, 0, 0] == 2.0 and after[0, -2, 0, 0] == 1.0
+    ring = RolloutCache(CFG)
+    m = CFG.cache_frames
+    for k in range(pushes):
+        mask = np.zeros(N, bool)
+        mask[[0, k + 1, -1]] = True
+        anchors = np.zeros((A, 11))
+        anchors[0, :2] = [1.0, 2.0]  # in frame k, whose origin is at x = k
+        ring.push(np.full((N, D), k + 1.0, np.float32), anchors, mask, np.array([k, 0.0, 0.0]), 0.5 * k)
+    feeds = ring.feeds(np.array([pushes, 0.0, 0.0]), 0.5 * pushes)
+    assert np.shares_memory(feeds["past_feature"], ring.feature) and feeds["past_feature"].flags.c_contiguous
+    stored = min(pushes, m)
+    for j in range(m - stored):
+        assert not feeds["past_mask"][0, j].any() and not feeds["past_feature"][0, j].any()
+        assert feeds["past_time"][0, j] == 0.0 and not feeds["past_pose"][0, j].any()
+    for j, k in enumerate(range(pushes - stored, pushes), start=m - stored):
+        kept = np.zeros(N, bool)
+        kept[[0, k + 1, -1]] = True
+        np.testing.assert_array_equal(feeds["past_mask"][0, j], kept)
+        np.testing.assert_array_equal(feeds["past_feature"][0, j, :, 0], np.where(kept, k + 1.0, 0.0))
+        assert feeds["past_time"][0, j] == pytest.approx(0.5 * (pushes - k))
+        np.testing.assert_allclose(feeds["past_agent_anchor"][0, j, 0, :2], [k + 1.0 - pushes, 2.0])
+    assert "past_agent_anchor" not in ring.feeds(np.zeros(3), 0.0, anchors=False)
     ring.reset()
-    push(3.0)
-    again = ring.feeds(np.zeros(3), 3.5)["past_feature"]
-    assert again[0, -1, 0, 0] == 3.0 and not again[0, :-1].any()
+    assert not ring.feeds(np.zeros(3), 0.0)["past_mask"].any()
+
+
+def test_rollout_cache_starts_from_the_re_associated_history():
+    from sparseworld.runtime.imq import RolloutCache
+
+    q = InstanceMemoryQueue(CFG)
+    _push(q, 1, [0, 0, 0], 0.0, [11, 22])
+    q.feature[0, :2, 0] = [11, 22]
+    tid = np.full(A, -1)
+    tid[:2] = [22, 11]  # the two tracks swapped slots
+    hist = q.feeds(np.array([1.0, 0, 0]), 0.5, tid, np.zeros((M, CFG.map_points, 2)), np.zeros(M, bool))
+    ring = RolloutCache(CFG)
+    ring.seed(q)
+    feeds = ring.feeds(np.array([1.0, 0, 0]), 0.5)
+    for name in ("past_feature", "past_mask", "past_time", "past_pose", "past_agent_anchor"):
+        np.testing.assert_array_equal(feeds[name], hist[name], err_msg=name)
+    assert feeds["past_feature"][0, -1, :2, 0].tolist() == [22, 11]

@@ -51,7 +51,7 @@ from tqdm import tqdm
 from sparseworld.runtime.config import ModelConfig, get_config
 from sparseworld.runtime.errors import SparseWorldError
 from sparseworld.runtime.geometry import compose_pose, relative_pose
-from sparseworld.runtime.imq import InstanceMemoryQueue, RolloutCache, seed_rollout
+from sparseworld.runtime.imq import InstanceMemoryQueue, RolloutCache
 from sparseworld.runtime.rollout import MAX_FRAME_GAP, ego_motion, next_ego_status
 
 from ..checkpoint import load_checkpoint, save_checkpoint
@@ -269,7 +269,7 @@ def push_history(streams: Streams, rows: list[int], records: list[dict], feature
     """After the baseline head: (seed the rollout caches from the history, then) push the frame."""
     for i, (b, r) in enumerate(zip(rows, records)):
         if seed:
-            seed_rollout(streams.imq[b], streams.rollout[b])
+            streams.rollout[b].seed(streams.imq[b])
         pts = r["map_anchor"].reshape(cfg.num_map, cfg.map_points, 2).astype(np.float64)
         streams.imq[b].push(features[i], r["agent_anchor"], pts, _token_mask(r), r["track_id"], r["pose"],
                             float(r["time"]))
@@ -332,7 +332,6 @@ class Objective(nn.Module):
 def rollout(stages, cfg: ModelConfig, batch: dict, base: dict, streams: Streams, rows: list[int], records: list[dict],
             features: np.ndarray) -> list[dict]:
     """The f-step Sparse Dreamer + FMP rollout of ``runtime.rollout.Pipeline.step``, batched."""
-    m, q = cfg.num_map, cfg.map_points
     dreamer, fmp = stages["dreamer_step"], stages["future_planner"]
     state = {"agent_anchor": batch["agent_anchor"], "agent_feature": base["planner_agent_feature"],
              "agent_score": batch["agent_score"], "agent_mask": batch["agent_mask"],
@@ -350,7 +349,7 @@ def rollout(stages, cfg: ModelConfig, batch: dict, base: dict, streams: Streams,
     for _ in range(cfg.future_steps):
         act = action.detach().numpy().astype(np.float64)
         motion = np.stack([ego_motion(a, cfg) for a in act])  # [B, 3]
-        past = _copy_feeds([c.feeds(p, t) for c, p, t in zip(caches, step_pose, step_time)],
+        past = _copy_feeds([c.feeds(p, t, anchors=False) for c, p, t in zip(caches, step_pose, step_time)],
                            ("past_feature", "past_mask", "past_time", "past_pose"))
         dream = dict(zip(dreamer.contract.output_names, dreamer(
             *[state[k] for k in ("agent_anchor", "agent_feature", "agent_score", "agent_mask", "map_anchor",
@@ -358,10 +357,8 @@ def rollout(stages, cfg: ModelConfig, batch: dict, base: dict, streams: Streams,
             action, torch.from_numpy(motion.astype(np.float32)), past["past_feature"], past["past_mask"],
             past["past_time"], past["past_pose"])))
         anchors = state["agent_anchor"].detach().numpy().astype(np.float64)
-        maps = state["map_anchor"].detach().numpy().reshape(len(rows), m, q, 2).astype(np.float64)
         for i, c in enumerate(caches):
-            c.push(step_features[i], anchors[i], maps[i], token_masks[i], records[i]["track_id"], step_pose[i],
-                   step_time[i])
+            c.push(step_features[i], anchors[i], token_masks[i], step_pose[i], step_time[i])
         step_pose = [compose_pose(p, mo) for p, mo in zip(step_pose, motion)]
         step_time = [t + cfg.dt for t in step_time]
         status = np.stack([next_ego_status(a, mo, s, cfg) for a, mo, s in zip(act, motion, status)])
