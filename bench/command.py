@@ -70,6 +70,7 @@ def summarise(raw: dict) -> dict:
         part.update(IPT=[x["baseline_head"] for x in t],
                     refiners=[x["motion_refiner"] + x["planning_refiner"] for x in t],
                     ATS=[x["ats"] for x in t], frame=[x["total"] for x in t], host=[x["host"] for x in t],
+                    rollout_host=[x["rollout_host"] for x in t],
                     dreamer_call=[x["dreamer_step"] / raw["future_steps"] for x in t],
                     fmp_call=[x["future_planner"] / raw["future_steps"] for x in t])
     return {"backend": raw["backend"], "label": LABELS[raw["backend"]], "threads": raw["threads"],
@@ -191,8 +192,8 @@ def targets(report: dict) -> list[dict]:
     for b in ("runtime-fp32", "runtime-fast"):
         if b in r and "error" not in r[b]:
             lat = r[b]["latency_ms"]
-            share = lat["host"]["p50"] / lat["IGT"]["p50"] * 100
-            add(f"host time outside session.run (whole frame, {b}) < 5% of IGT", share, share < 5, "%")
+            share = lat["rollout_host"]["p50"] / lat["IGT"]["p50"] * 100
+            add(f"host time outside session.run in the rollout ({b}) < 5% of IGT", share, share < 5, "%")
             add(f"ATS < 2 ms per frame ({b})", lat["ATS"]["p50"], lat["ATS"]["p50"] < 2, "ms")
     for b in ("runtime-fp32", "runtime-fast"):
         key = f"dense-runtime / {b}"

@@ -10,6 +10,8 @@ features and scores stay as they were, and the FMP gives them no motion of their
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .config import ModelConfig
@@ -35,10 +37,22 @@ class TopKRunner:
         if not 0 < k <= cfg.num_agents:
             raise ValueError(f"top-k must be in [1, {cfg.num_agents}], got {k}")
         self.runner, self.cfg, self.k = runner, cfg, k
+        self.host_seconds = 0.0  # spent in run() outside the inner runner (gathers, GIA, scatters)
 
     def run(self, stage: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if stage not in FAST_STAGES:
             return self.runner.run(stage, feeds)
+        t0 = time.perf_counter()
+        small, top = self._gather(feeds)
+        t1 = time.perf_counter()
+        out = self.runner.run(stage, small)
+        t2 = time.perf_counter()
+        full = self._scatter(stage, feeds, out, top)
+        self.host_seconds += t1 - t0 + time.perf_counter() - t2
+        return full
+
+    def _gather(self, feeds: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """The K-slot feeds and the slots kept (the K most confident occupied ones, in slot order)."""
         a = self.cfg.num_agents
         rank = np.where(feeds["agent_mask"][0], feeds["agent_score"][0], -1.0)
         top = np.sort(np.argsort(-rank, kind="stable")[: self.k])  # slot order kept
@@ -52,7 +66,10 @@ class TopKRunner:
                 small[name] = np.take(value, tokens, axis=2)
             else:
                 small[name] = value
-        out = self.runner.run(stage, small)
+        return small, top
+
+    def _scatter(self, stage: str, feeds: dict[str, np.ndarray], out: dict[str, np.ndarray],
+                 top: np.ndarray) -> dict[str, np.ndarray]:
         full = self._carried(stage, feeds)
         for name, value in out.items():
             if _agent_axis(name) is not None:

@@ -88,6 +88,7 @@ class RolloutResult:
     refined_plan: dict[str, np.ndarray]  # planning refiner outputs
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage (summed over steps)
     rollout_wall: float = 0.0  # seconds of the f-step rollout, cache updates and host work included (IGT)
+    rollout_host: float = 0.0  # seconds of it outside the dreamer and FMP calls (host work)
     reset: str | None = None  # why the cache was reset before this frame, if it was
 
 
@@ -107,10 +108,13 @@ class Pipeline:
         self.last_time = None
 
     def _run(self, stage: str, feeds: dict[str, np.ndarray], timings: dict[str, float]) -> dict[str, np.ndarray]:
+        """Run a stage; ``timings[stage]`` adds its time less the runner's own host work (``host_seconds``)."""
         names = CONTRACTS[stage].input_names
+        host = getattr(self.runner, "host_seconds", 0.0)
         t0 = time.perf_counter()
         out = self.runner.run(stage, {k: feeds[k] for k in names})
-        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+        spent = time.perf_counter() - t0 - (getattr(self.runner, "host_seconds", 0.0) - host)
+        timings[stage] = timings.get(stage, 0.0) + spent
         return out
 
     def _check_time(self, frame: Frame) -> str | None:
@@ -176,6 +180,7 @@ class Pipeline:
             future.append({**dream, **fmp, "features": step_features})
             poses.append(relative_pose(pose, step_pose))
         rollout_wall = time.perf_counter() - rollout_start
+        rollout_host = rollout_wall - timings["dreamer_step"] - timings["future_planner"]
 
         # refiners: the predicted frames as context, carried into the current ego frame
         future_pose = np.stack(poses)  # [f, 3]
@@ -191,4 +196,5 @@ class Pipeline:
         refined_plan = self._run("planning_refiner", {**cur_state, **context}, timings)
         return RolloutResult(base=base, future=future, future_pose=future_pose, forecast_agent_anchor=fut_anchor,
                              forecast_map_points=fut_map, refined_motion=refined_motion, refined_plan=refined_plan,
-                             timings=timings, rollout_wall=rollout_wall, reset=reset)
+                             timings=timings, rollout_wall=rollout_wall, rollout_host=rollout_host,
+                             reset=reset)

@@ -138,8 +138,8 @@ class Runtime:
             t_ats = time.perf_counter()
             a = frame.agents
             motions = {"base": r.base, "refined": r.refined_motion}
-            forecasts = [forecast_boxes(o["motion"][0], o["motion_score"][0], a.anchors, a.score, a.mask,
-                                        cfg.plan_steps) for o in motions.values()]
+            forecasts = forecast_boxes([(o["motion"][0], o["motion_score"][0]) for o in motions.values()],
+                                       a.anchors, a.score, a.mask, cfg.plan_steps)
             candidates = {"base": plan_trajectory(r.base["action"][0], cfg), "future": future_trajectory(r, cfg),
                           "refined": plan_trajectory(r.refined_plan["action"][0], cfg)}
             selection = select_trajectory(candidates, forecasts, (float(frame.ego.size[0]), float(frame.ego.size[1])),
@@ -160,6 +160,7 @@ class Runtime:
         timings["rollout"] = r.rollout_wall * 1e3  # IGT: f x (dreamer + FMP) with cache updates
         timings["total"] = (t_end - t0) * 1e3
         timings["host"] = timings["total"] - timings["ats"] - sum(r.timings.values()) * 1e3
+        timings["rollout_host"] = r.rollout_host * 1e3  # the part of "host" inside the rollout (IGT)
         f = cfg.future_steps
         forecast_agents = AgentSet(anchors=r.forecast_agent_anchor.astype(np.float32),
                                    cls=np.broadcast_to(a.cls, (f, len(a.cls))).copy(),

@@ -16,6 +16,8 @@ twin used in training (``models/training/scl.py``) implements the same definitio
 """
 from __future__ import annotations
 
+import math
+
 import fcl
 import numpy as np
 
@@ -40,10 +42,11 @@ def trajectory_headings(traj: np.ndarray, start: np.ndarray | None = None, start
 
 
 def ego_boxes(traj: np.ndarray, size: tuple[float, float], center_offset: float) -> np.ndarray:
-    """Ego boxes ``[P, 5]`` along a trajectory of its reference point."""
+    """Ego boxes ``[..., P, 5]`` along trajectories ``[..., P, 2]`` of its reference point."""
+    traj = np.asarray(traj, dtype=np.float64)
     yaw = trajectory_headings(traj)
-    centre = np.asarray(traj, dtype=np.float64) + center_offset * np.stack([np.cos(yaw), np.sin(yaw)], -1)
-    return np.column_stack([centre, yaw, np.full(len(yaw), size[0]), np.full(len(yaw), size[1])])
+    centre = traj + center_offset * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    return np.concatenate([centre, yaw[..., None], np.broadcast_to(np.asarray(size, np.float64), yaw.shape + (2,))], -1)
 
 
 def _transform(box: np.ndarray) -> fcl.Transform:
@@ -98,13 +101,14 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> tup
     agent's centre to the ego's.
     """
     res = fcl.DistanceResult()
-    d = fcl.distance(ego, agent, _DISTANCE, res)
-    p_ego, p_agent = (np.asarray(p[:2], dtype=np.float64) for p in res.nearest_points)
-    push = p_ego - p_agent if d >= 0 else p_agent - p_ego
-    if np.hypot(*push) < 1e-9:
-        push = ego.getTranslation()[:2] - agent.getTranslation()[:2]
-    norm = np.hypot(*push)
-    return float(d), (push / norm if norm > 1e-12 else np.array([1.0, 0.0]))
+    d = float(fcl.distance(ego, agent, _DISTANCE, res))
+    (ex, ey, _), (ax, ay, _) = res.nearest_points  # scalar math: a dozen of these per frame
+    px, py = (ex - ax, ey - ay) if d >= 0 else (ax - ex, ay - ey)
+    if math.hypot(px, py) < 1e-9:
+        (ex, ey, _), (ax, ay, _) = ego.getTranslation(), agent.getTranslation()
+        px, py = ex - ax, ey - ay
+    norm = math.hypot(px, py)
+    return d, (np.array([px / norm, py / norm]) if norm > 1e-12 else np.array([1.0, 0.0]))
 
 
 def ego_objects_of(ego: np.ndarray, pool: BoxPool | None = None) -> list:
@@ -172,23 +176,25 @@ class Obstacles:
                 out[t] += (theta - d) * n
         return out
 
-    def collisions(self, egos: np.ndarray, ego_objects: list | None = None, sep: np.ndarray | None = None) -> np.ndarray:
-        """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box at step t? One python-fcl
-        broadphase manager per step holds the agents that may touch any of the C trajectories
-        (``sep``: their separations ``[C, P, K]``, if made already)."""
-        egos = egos.reshape(-1, *egos.shape[-2:])
-        objs = ego_objects or [ego_objects_of(e) for e in egos]
-        near = near_mask(egos, self.boxes, self.mask, 0.0, sep)
-        hit = np.zeros(egos.shape[:2], bool)
-        for t in np.flatnonzero(near.any(axis=1)):
-            manager = fcl.DynamicAABBTreeCollisionManager()
-            manager.registerObjects([self.object(t, k) for k in np.flatnonzero(near[t])])
-            manager.setup()
-            for c in range(len(egos)):
-                data = fcl.CollisionData()
-                manager.collide(objs[c][t], data, fcl.defaultCollisionCallback)
-                hit[c, t] = data.result.is_collision
-        return hit
+
+def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list,
+               seps: list[np.ndarray] | None = None) -> np.ndarray:
+    """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box of any forecast at step t? One
+    python-fcl broadphase manager per step holds the agents of every forecast that may touch
+    any of the C trajectories (``seps``: per forecast, separations ``[C, P, K]``, if made already)."""
+    egos = egos.reshape(-1, *egos.shape[-2:])
+    near = [near_mask(egos, f.boxes, f.mask, 0.0, None if seps is None else sep)
+            for f, sep in zip(forecasts, seps or [None] * len(forecasts))]
+    hit = np.zeros(egos.shape[:2], bool)
+    for t in np.flatnonzero(np.any([n.any(axis=1) for n in near], axis=0)):
+        manager = fcl.DynamicAABBTreeCollisionManager()
+        manager.registerObjects([f.object(t, k) for f, n in zip(forecasts, near) for k in np.flatnonzero(n[t])])
+        manager.setup()
+        for c in range(len(egos)):
+            data = fcl.CollisionData()
+            manager.collide(ego_objects[c][t], data, fcl.defaultCollisionCallback)
+            hit[c, t] = data.result.is_collision
+    return hit
 
 
 def sav_vectors(ego_xy: np.ndarray, ego_size: tuple[float, float], center_offset: float, agent_boxes: np.ndarray,

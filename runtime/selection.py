@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .safety import THETA, BoxPool, Obstacles, ego_boxes, ego_objects_of, scl, separation, trajectory_headings
+from .safety import (THETA, BoxPool, Obstacles, collisions, ego_boxes, ego_objects_of, scl, separation,
+                     trajectory_headings)
 
 CANDIDATES = ("base", "future", "refined")
 TIE_ORDER = ("refined", "base", "future")
@@ -49,19 +50,22 @@ class Selection:
     adjusted_collides: bool
 
 
-def forecast_boxes(motion: np.ndarray, motion_score: np.ndarray, anchors: np.ndarray, score: np.ndarray,
-                   mask: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Obstacle boxes ``[P, n, 5]`` and mask ``[P, n]`` from the best motion mode of each of the
-    ``n`` agent slots that hold an obstacle (occupied, score at least MIN_OBSTACLE_SCORE)."""
+def forecast_boxes(motions: list[tuple[np.ndarray, np.ndarray]], anchors: np.ndarray, score: np.ndarray,
+                   mask: np.ndarray, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per motion forecast ``(motion [A, K, T, 2], motion_score [A, K])``: obstacle boxes
+    ``[P, n, 5]`` and mask ``[P, n]`` from the best motion mode of each of the ``n`` agent slots
+    that hold an obstacle (occupied, score at least MIN_OBSTACLE_SCORE)."""
     keep = np.flatnonzero(mask & (score >= MIN_OBSTACLE_SCORE))
     n = len(keep)
-    best = motion_score[keep].argmax(-1)  # [n]
-    path = motion[keep, best, :steps].astype(np.float64)  # [n, P, 2]
+    paths = np.stack([motion[keep, score_[keep].argmax(-1), :steps] for motion, score_ in motions])  # [F, n, P, 2]
+    paths = paths.astype(np.float64)
     a = anchors[keep].astype(np.float64)
-    yaw = trajectory_headings(path, a[:, :2], np.arctan2(a[:, 6], a[:, 7]))  # [n, P]
-    size = np.exp(a[:, 3:5])  # [n, 2]
-    boxes = np.concatenate([path, yaw[..., None], np.broadcast_to(size[:, None], (n, steps, 2))], -1)
-    return boxes.transpose(1, 0, 2), np.ones((steps, n), bool)
+    lead = paths.shape[:2]
+    yaw = trajectory_headings(paths, np.broadcast_to(a[:, :2], (*lead, 2)),
+                              np.broadcast_to(np.arctan2(a[:, 6], a[:, 7]), lead))  # [F, n, P]
+    size = np.broadcast_to(np.exp(a[:, 3:5])[:, None], (n, steps, 2))  # [n, P, 2]
+    return [(np.concatenate([p, y[..., None], size], -1).transpose(1, 0, 2), np.ones((steps, n), bool))
+            for p, y in zip(paths, yaw)]
 
 
 def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[np.ndarray, np.ndarray]],
@@ -74,13 +78,11 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
         pool.reset()
     names = list(CANDIDATES)
     trajs = np.stack([np.asarray(candidates[n], dtype=np.float64) for n in names])  # [3, P, 2]
-    egos = np.stack([ego_boxes(t, ego_size, center_offset) for t in trajs])  # [3, P, 5]
+    egos = ego_boxes(trajs, ego_size, center_offset)  # [3, P, 5]
     objects = [ego_objects_of(e, pool) for e in egos]
     obstacles = [Obstacles(b, m, pool) for b, m in forecasts]
     seps = [separation(egos, obs.boxes) for obs in obstacles]  # [3, P, K] per forecast: screens fcl's queries
-    steps = np.zeros(egos.shape[:2], bool)
-    for obs, sep in zip(obstacles, seps):
-        steps |= obs.collisions(egos, objects, sep)
+    steps = collisions(obstacles, egos, objects, seps)  # under either forecast
     reports = {}
     for i, name in enumerate(names):
         worst = max((obs.sav(egos[i], theta, objects[i], sep[i]) for obs, sep in zip(obstacles, seps)), key=scl)
@@ -89,9 +91,9 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
     eligible = free or list(TIE_ORDER)
     selected = min(eligible, key=lambda n: (reports[n].scl, TIE_ORDER.index(n)))
     adjusted = reports[selected].trajectory + reports[selected].sav
-    adjusted_ego = ego_boxes(adjusted, ego_size, center_offset)
-    adjusted_objects = [ego_objects_of(adjusted_ego, pool)]
-    after = np.zeros(len(adjusted), bool)
-    for obs in obstacles:
-        after |= obs.collisions(adjusted_ego, adjusted_objects)[0]
+    if reports[selected].sav.any():
+        adjusted_ego = ego_boxes(adjusted, ego_size, center_offset)
+        after = collisions(obstacles, adjusted_ego, [ego_objects_of(adjusted_ego, pool)])[0]
+    else:  # no adjustment: the adjusted plan is the selected one, already checked
+        after = reports[selected].collision_steps
     return Selection(reports, selected, adjusted, all_collide=not free, adjusted_collides=bool(after.any()))
