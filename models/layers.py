@@ -14,10 +14,11 @@ import torch.nn.functional as F
 from torch import nn
 
 MASKED = -1e9  # additive attention bias of a masked key
-# Exported graphs split an attention over more than 2 * QUERY_BLOCK queries into blocks of
-# QUERY_BLOCK query rows: onnxruntime's Attention kernel holds every head's full score matrix,
-# and in blocks it runs about 2x faster with a fraction of the memory at 1,001 tokens
-# (``python -m sparseworld.bench.attention``). PyTorch's fused kernel is not blocked.
+# Exported graphs split an attention of more than 2 * QUERY_BLOCK queries over as many keys
+# (the dreamer's self-attentions) into blocks of QUERY_BLOCK query rows: onnxruntime's
+# Attention kernel holds every head's full score matrix, and in blocks it runs faster with a
+# fraction of the memory at 1,001 tokens (``python -m sparseworld.bench.attention``). Few keys
+# (the planners' top-k attentions) gain nothing from blocks. PyTorch's fused kernel is not blocked.
 QUERY_BLOCK = 256
 
 
@@ -31,9 +32,9 @@ def key_bias(mask: torch.Tensor, queries: int) -> torch.Tensor:
 
 def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
     """Scaled dot-product attention of ``[B, H, Lq, Dh]`` queries over keys kept by ``key_mask [B, Lk]``;
-    in query blocks when exporting (see ``QUERY_BLOCK``)."""
+    in query blocks when exporting a large one (see ``QUERY_BLOCK``)."""
     lq = q.shape[2]
-    if torch.onnx.is_in_onnx_export() and lq > 2 * QUERY_BLOCK:
+    if torch.onnx.is_in_onnx_export() and min(lq, k.shape[2]) > 2 * QUERY_BLOCK:
         return torch.cat([F.scaled_dot_product_attention(qb, k, v, attn_mask=key_bias(key_mask, qb.shape[2]))
                           for qb in q.split(QUERY_BLOCK, dim=2)], 2)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias(key_mask, lq))

@@ -111,10 +111,20 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> tup
     return d, (np.array([px / norm, py / norm]) if norm > 1e-12 else np.array([1.0, 0.0]))
 
 
-def ego_objects_of(ego: np.ndarray, pool: BoxPool | None = None) -> list:
-    """fcl objects of ego boxes ``[P, 5]``."""
-    make = _make(pool)
-    return [make(b) for b in ego]
+class EgoObjects:
+    """fcl objects of ego boxes ``[P, 5]``, each made when first needed (most steps have no agent
+    near enough to need one)."""
+
+    def __init__(self, boxes: np.ndarray, pool: BoxPool | None = None):
+        self.boxes = boxes
+        self._make = _make(pool)
+        self._objects: dict[int, fcl.CollisionObject] = {}
+
+    def __getitem__(self, t: int) -> fcl.CollisionObject:
+        obj = self._objects.get(t)
+        if obj is None:
+            obj = self._objects[t] = self._make(self.boxes[t])
+        return obj
 
 
 _NEAR_SLACK = 1e-6  # m: boxes that touch to rounding count as near (fcl decides)
@@ -163,12 +173,12 @@ class Obstacles:
             obj = self._objects[(t, k)] = self._make(self.boxes[t, k])
         return obj
 
-    def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: list | None = None,
+    def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: EgoObjects | None = None,
             sep: np.ndarray | None = None) -> np.ndarray:
         """Safety Adjustment Vectors ``[P, 2]`` of ego boxes ``[P, 5]`` (see the module docstring);
         ``ego_objects``: their fcl objects, ``sep``: ``[P, K]`` separations, if made already."""
         out = np.zeros((len(ego), 2))
-        objs = ego_objects or ego_objects_of(ego)
+        objs = EgoObjects(ego) if ego_objects is None else ego_objects
         near = near_mask(ego, self.boxes, self.mask, theta, None if sep is None else sep[None])
         for t, k in np.argwhere(near):
             d, n = signed_distance(objs[t], self.object(t, k))
@@ -177,7 +187,7 @@ class Obstacles:
         return out
 
 
-def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list,
+def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[EgoObjects],
                seps: list[np.ndarray] | None = None) -> np.ndarray:
     """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box of any forecast at step t? One
     python-fcl broadphase manager per step holds the agents of every forecast that may touch

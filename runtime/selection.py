@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .safety import (THETA, BoxPool, Obstacles, collisions, ego_boxes, ego_objects_of, scl, separation,
+from .safety import (THETA, BoxPool, EgoObjects, Obstacles, collisions, ego_boxes, scl, separation,
                      trajectory_headings)
 
 CANDIDATES = ("base", "future", "refined")
@@ -79,7 +79,7 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
     names = list(CANDIDATES)
     trajs = np.stack([np.asarray(candidates[n], dtype=np.float64) for n in names])  # [3, P, 2]
     egos = ego_boxes(trajs, ego_size, center_offset)  # [3, P, 5]
-    objects = [ego_objects_of(e, pool) for e in egos]
+    objects = [EgoObjects(e, pool) for e in egos]
     obstacles = [Obstacles(b, m, pool) for b, m in forecasts]
     seps = [separation(egos, obs.boxes) for obs in obstacles]  # [3, P, K] per forecast: screens fcl's queries
     steps = collisions(obstacles, egos, objects, seps)  # under either forecast
@@ -93,7 +93,7 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
     adjusted = reports[selected].trajectory + reports[selected].sav
     if reports[selected].sav.any():
         adjusted_ego = ego_boxes(adjusted, ego_size, center_offset)
-        after = collisions(obstacles, adjusted_ego, [ego_objects_of(adjusted_ego, pool)])[0]
+        after = collisions(obstacles, adjusted_ego, [EgoObjects(adjusted_ego, pool)])[0]
     else:  # no adjustment: the adjusted plan is the selected one, already checked
         after = reports[selected].collision_steps
     return Selection(reports, selected, adjusted, all_collide=not free, adjusted_collides=bool(after.any()))
