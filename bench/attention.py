@@ -119,6 +119,21 @@ def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int 
     return out
 
 
+def random_feeds(sess, seed: int = 0) -> dict[str, np.ndarray]:
+    """Inputs for every input of an onnxruntime session: masks mostly True, non-negative floats, zero ints."""
+    rng = np.random.default_rng(seed)
+    feeds = {}
+    for i in sess.get_inputs():
+        shape = [d if isinstance(d, int) else 1 for d in i.shape]
+        if "bool" in i.type:
+            feeds[i.name] = rng.random(shape) < 0.8
+        elif "int" in i.type:
+            feeds[i.name] = np.zeros(shape, np.int64)
+        else:
+            feeds[i.name] = np.abs(rng.standard_normal(shape)).astype(np.float32) * 0.1
+    return feeds
+
+
 def profile_graph(path: Path, threads: int = 2, calls: int = 3) -> dict[str, float]:
     """Share (%) of onnxruntime kernel time per operator type over ``calls`` runs of a graph on
     random inputs (masks mostly True, times non-negative)."""
@@ -130,16 +145,7 @@ def profile_graph(path: Path, threads: int = 2, calls: int = 3) -> dict[str, flo
     with tempfile.TemporaryDirectory() as tmp:
         opts.profile_file_prefix = str(Path(tmp) / "profile")
         sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        rng = np.random.default_rng(0)
-        feeds = {}
-        for i in sess.get_inputs():
-            shape = [d if isinstance(d, int) else 1 for d in i.shape]
-            if "bool" in i.type:
-                feeds[i.name] = rng.random(shape) < 0.8
-            elif "int" in i.type:
-                feeds[i.name] = np.zeros(shape, np.int64)
-            else:
-                feeds[i.name] = np.abs(rng.standard_normal(shape)).astype(np.float32) * 0.1
+        feeds = random_feeds(sess)
         for _ in range(calls):
             sess.run(None, feeds)
         events = json.loads(Path(sess.end_profiling()).read_text())

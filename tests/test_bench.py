@@ -62,3 +62,13 @@ def test_the_attention_probe_times_kernels_that_agree_with_numpy():
     assert set(found) == {"torch-sdpa", "ort-attention", "ort-attention-blocked", "ort-mha-masked", "ort-mha-unmasked"}
     for name, r in found.items():
         assert r["ms"] > 0 and r["max_err"] < 1e-5, name
+
+
+def test_the_iobinding_probe_times_every_graph_with_the_same_outputs(tiny_artifacts):
+    from sparseworld.bench.iobinding import compare, graphs
+
+    folder = tiny_artifacts[0]
+    files = graphs(folder)
+    assert {f.name for f in files} >= {"dreamer_step.onnx", "future_planner.onnx", "baseline_head.onnx"}
+    r = compare(files[0], threads=1, rounds=1, calls=1)  # raises if IO binding changed an output
+    assert r["run_ms"] > 0 and r["iobinding_ms"] > 0 and r["ratio"] == pytest.approx(r["iobinding_ms"] / r["run_ms"])
