@@ -20,7 +20,6 @@ import onnx
 from sparseworld.models.runner import TorchRunner
 from sparseworld.models.stages import STAGE_CLASSES, Stage
 from sparseworld.runtime.config import ModelConfig
-from sparseworld.runtime.fastpath import TopKRunner
 from sparseworld.runtime.manifest import (FAST_STAGES, FORMAT, FORMAT_VERSION, MANIFEST, check_manifest, interface,
                                           sha256_file)
 from sparseworld.runtime.sessions import OrtRunner
@@ -79,8 +78,9 @@ def export_artifacts(cfg: ModelConfig, stages: dict[str, Stage], out: Path, scen
     data = {"format": FORMAT, "format_version": FORMAT_VERSION, "versions": _versions(), "exporter": EXPORTER,
             "opset": opset, "config": cfg.to_dict(), "weights": weights, "stages": {"fp32": entries}}
     if fast_topk:
-        data["fast_path"] = {"topk_agents": fast_topk, "stages": {"fp32": _export_fast(cfg, stages, out, fast_topk,
-                                                                                       opset, log)}}
+        fast_stages = _fast_stages(cfg, stages, fast_topk)
+        data["fast_path"] = {"topk_agents": fast_topk,
+                             "stages": {"fp32": _export_fast(cfg, fast_stages, out, fast_topk, opset, log)}}
     if precision == "int8":
         from .quantize import quantize_stages
         data["stages"]["int8"] = {stage: _stage_entry(out, file, stage, cfg)
@@ -97,8 +97,8 @@ def export_artifacts(cfg: ModelConfig, stages: dict[str, Stage], out: Path, scen
     precisions = ["fp32"] + (["int8"] if precision == "int8" else [])
     reports = {p: run_ladder(cfg, reference, OrtRunner(manifest, p), sequences, p) for p in precisions}
     for p in precisions if fast_topk else []:
-        fast_runner = TopKRunner(OrtRunner(manifest, p, fast=True), cfg, fast_topk)
-        reports[f"fast-{p}"] = run_ladder(cfg, reference, fast_runner, sequences, f"fast-{p}")
+        reports[f"fast-{p}"] = run_ladder(cfg, reference, OrtRunner(manifest, p, fast=True), sequences, f"fast-{p}",
+                                          fast_k=fast_topk, fast_reference=TorchRunner(fast_stages))
     data["validation"] = {p: r.to_dict() for p, r in reports.items()}
     passed = all(r.passed for r in reports.values())
     target = out / (MANIFEST if passed else FAILED)
@@ -108,16 +108,24 @@ def export_artifacts(cfg: ModelConfig, stages: dict[str, Stage], out: Path, scen
     return ExportResult(passed, out, reports, _closing_table(data, reports))
 
 
-def _export_fast(cfg: ModelConfig, stages: dict[str, Stage], out: Path, k: int, opset: int, log) -> dict:
-    """The dreamer and FMP rebuilt for k agent slots with the same weights, exported."""
+def _fast_stages(cfg: ModelConfig, stages: dict[str, Stage], k: int) -> dict[str, Stage]:
+    """The dreamer and FMP rebuilt for k agent slots with the same weights."""
+    fast_cfg = replace(cfg, num_agents=k)
+    out = {}
+    for stage in FAST_STAGES:
+        out[stage] = STAGE_CLASSES[stage](fast_cfg).eval()
+        out[stage].load_state_dict(stages[stage].state_dict())
+    return out
+
+
+def _export_fast(cfg: ModelConfig, fast_stages: dict[str, Stage], out: Path, k: int, opset: int, log) -> dict:
+    """The K-slot dreamer and FMP exported."""
     fast_cfg = replace(cfg, num_agents=k)
     entries = {}
-    for stage in FAST_STAGES:
-        module = STAGE_CLASSES[stage](fast_cfg)
-        module.load_state_dict(stages[stage].state_dict())
+    for stage, module in fast_stages.items():
         file = f"{stage}.top{k}.onnx"
         log(f"[{stage}] fast path: export for the top {k} agent slots -> {out / file}")
-        export_stage(module.eval(), fast_cfg, out / file, opset)
+        export_stage(module, fast_cfg, out / file, opset)
         entries[stage] = _stage_entry(out, file, stage, fast_cfg)
     return entries
 

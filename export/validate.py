@@ -24,6 +24,7 @@ import numpy as np
 from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.contracts import CONTRACTS
 from sparseworld.runtime.frames import Frame, build_frame, keyframe_steps
+from sparseworld.runtime.manifest import FAST_STAGES
 from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.rollout import Pipeline, RolloutResult, StageRunner
 from sparseworld.runtime.scenes import load_scene, scene_files
@@ -167,8 +168,9 @@ def stage_parity(calls: list[tuple[str, dict, dict]], runner: StageRunner, gate:
     return rows
 
 
-def _run_sequences(cfg: ModelConfig, runner: StageRunner, sequences: list[list[Frame]]) -> list[RolloutResult]:
-    pipe, out = Pipeline(cfg, runner), []
+def _run_sequences(cfg: ModelConfig, runner: StageRunner, sequences: list[list[Frame]],
+                   fast_k: int | None = None) -> list[RolloutResult]:
+    pipe, out = Pipeline(cfg, runner, fast_k), []
     for frames in sequences:
         pipe.reset()
         out += [pipe.step(f) for f in frames]
@@ -189,17 +191,32 @@ def _plan_agrees(ref: dict, got: dict, command: int, margin: float) -> bool | No
 
 
 def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner, sequences: list[list[Frame]],
-               precision: str = "fp32") -> LadderReport:
-    """All three rungs; failures are collected (not raised) so the report shows every one."""
+               precision: str = "fp32", fast_k: int | None = None,
+               fast_reference: StageRunner | None = None) -> LadderReport:
+    """All three rungs; failures are collected (not raised) so the report shows every one.
+
+    ``fast_k``: the candidate runs the fast path (its dreamer and FMP take K agent slots); rung 1
+    then replays the candidate's own K-slot calls of those two stages through ``fast_reference``
+    (the K-slot PyTorch modules), and the reference's calls of the other stages through the candidate.
+    """
     report = LadderReport(precision)
     exact = precision == "fp32"  # reduced precision and the fast path are gated at task level
     recorder = RecordingRunner(reference)
     ref_results = _run_sequences(cfg, recorder, sequences)
-    got_results = _run_sequences(cfg, candidate, sequences)
+    if fast_k:
+        fast_recorder = RecordingRunner(candidate)
+        got_results = _run_sequences(cfg, fast_recorder, sequences, fast_k)
+    else:
+        got_results = _run_sequences(cfg, candidate, sequences)
     frames = [f for seq in sequences for f in seq]
     report.frames = len(frames)
     # rung 1
-    report.parity = stage_parity(recorder.calls, candidate, gate=exact)
+    if fast_k:
+        report.parity = (stage_parity([c for c in recorder.calls if c[0] not in FAST_STAGES], candidate, exact)
+                         + stage_parity([c for c in fast_recorder.calls if c[0] in FAST_STAGES], fast_reference,
+                                        exact))
+    else:
+        report.parity = stage_parity(recorder.calls, candidate, gate=exact)
     report.failures += [f"{p.stage}.{p.output}: max abs {p.max_abs:.2e}, cosine {p.cosine:.7f}"
                         for p in report.parity if not p.passed]
     # rung 2

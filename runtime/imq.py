@@ -170,16 +170,21 @@ class RolloutCache:
         self.present[:] = False
         self.count = 0
 
-    def seed(self, history: InstanceMemoryQueue) -> None:
+    def seed(self, history: InstanceMemoryQueue, tokens: np.ndarray | None = None) -> None:
         """Start from the history as last re-associated by ``history.feeds``: its m entries, in the
-        current frame's slot order (features and masks as fed, anchors in their own ego frames)."""
+        current frame's slot order (features and masks as fed, anchors in their own ego frames);
+        ``tokens``: only these of the history's tokens (the fast path's K agent slots first)."""
         m, a = self.capacity, self.cfg.num_agents
+        past_feature, past_mask = history.past_feature[0], history.past_mask[0]
+        if tokens is not None:
+            past_feature, past_mask = past_feature[:, tokens], past_mask[:, tokens]
         # the first copy only: a position of the second is read only after a push wrote it
-        self.feature[0, :m] = history.past_feature[0]
-        self.mask[0, :m] = history.past_mask[0]
+        self.feature[0, :m] = past_feature
+        self.mask[0, :m] = past_mask
         self.present[:] = False
         for j, i, idx in history.aligned:
-            self.agent_anchor[j] = history.agent_anchor[i, idx[:a]]
+            slots = idx[:history.cfg.num_agents]
+            self.agent_anchor[j] = history.agent_anchor[i, slots if tokens is None else slots[tokens[:a]]]
             self.pose[j], self.time[j], self.present[j] = history.pose[i], history.time[i], True
         self.count = m
 

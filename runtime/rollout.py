@@ -16,6 +16,8 @@ One frame at time t:
    step j-1 is pushed into the rollout cache, the FMP runs on I_j (history: the rollout
    cache) and gives C_j;
 3. the motion and planning refiners run with the f predicted frames as context.
+
+With ``fast_k`` the rollout of step 2 runs on the top-K agent slots (``fastpath.py``).
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ from .errors import FrameError
 from .feeds import ego_status, frame_feeds
 from .frames import Frame
 from .geometry import compose_pose, relative_pose, rotate, to_parent, transform_anchors
+from .fastpath import TopKSlots, gia_carry
 from .imq import InstanceMemoryQueue, RolloutCache
 
 # A frame arriving later than this after the previous one starts a new scene (cache reset).
@@ -95,11 +98,14 @@ class RolloutResult:
 class Pipeline:
     """The per-frame loop over one runner; holds the Instance Memory Queue across frames."""
 
-    def __init__(self, cfg: ModelConfig, runner: StageRunner):
+    def __init__(self, cfg: ModelConfig, runner: StageRunner, fast_k: int | None = None):
+        """``fast_k``: roll out on the top-K agent slots (``runtime/fastpath.py``; the runner's
+        dreamer and FMP then take K agent slots)."""
         self.cfg = cfg
         self.runner = runner
+        self.fast = TopKSlots(cfg, fast_k) if fast_k else None
         self.history = InstanceMemoryQueue(cfg)
-        self.rollout = RolloutCache(cfg)
+        self.rollout = RolloutCache(self.fast.small if self.fast else cfg)
         self.last_time: float | None = None
 
     def reset(self) -> None:
@@ -108,13 +114,10 @@ class Pipeline:
         self.last_time = None
 
     def _run(self, stage: str, feeds: dict[str, np.ndarray], timings: dict[str, float]) -> dict[str, np.ndarray]:
-        """Run a stage; ``timings[stage]`` adds its time less the runner's own host work (``host_seconds``)."""
         names = CONTRACTS[stage].input_names
-        host = getattr(self.runner, "host_seconds", 0.0)
         t0 = time.perf_counter()
         out = self.runner.run(stage, {k: feeds[k] for k in names})
-        spent = time.perf_counter() - t0 - (getattr(self.runner, "host_seconds", 0.0) - host)
-        timings[stage] = timings.get(stage, 0.0) + spent
+        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
         return out
 
     def _check_time(self, frame: Frame) -> str | None:
@@ -141,18 +144,28 @@ class Pipeline:
         token_mask = np.concatenate([frame.agents.mask, frame.map.mask, [True]])
         features = np.concatenate([base["planner_agent_feature"][0], base["planner_map_feature"][0],
                                    base["planner_ego_feature"]], axis=0)
-        self.rollout.seed(self.history)
-        self.history.push(features, frame.agents.anchors, map_points, token_mask, frame.agents.track_id, pose, now)
-        self.last_time = now
-
-        # rollout: instances of the current step, in the current step's ego frame
+        # rollout: instances of the current step, in the current step's ego frame (fast path: K agent slots)
         state = {"agent_anchor": current["agent_anchor"], "agent_feature": base["planner_agent_feature"],
                  "agent_score": current["agent_score"], "agent_mask": current["agent_mask"],
                  "map_anchor": current["map_anchor"], "map_feature": base["planner_map_feature"],
                  "map_score": current["map_score"], "map_mask": current["map_mask"],
                  "ego_feature": base["planner_ego_feature"]}
+        fast = self.fast
+        if fast is not None:
+            top = fast.select(frame.agents.mask, frame.agents.score)
+            tokens = fast.tokens(top)
+            state = fast.gather(state, top)
+            step_features, rollout_mask = features[tokens], token_mask[tokens]
+            carried = frame.agents.anchors.astype(np.float64)  # left-out slots, moved by GIA step by step
+        else:
+            tokens, step_features, rollout_mask = None, features, token_mask
+        agent_mask = state["agent_mask"]
+        self.rollout.seed(self.history, tokens)
+        self.history.push(features, frame.agents.anchors, map_points, token_mask, frame.agents.track_id, pose, now)
+        self.last_time = now
+
         action, status = base["action"], ego_status(frame)[None]
-        step_pose, step_time, step_features = pose, now, features
+        step_pose, step_time = pose, now
         future, poses = [], []
         rollout_start = time.perf_counter()
         for _ in range(cfg.future_steps):
@@ -160,12 +173,12 @@ class Pipeline:
             past = self.rollout.feeds(step_pose, step_time, anchors=False)
             dream = self._run("dreamer_step", {**state, "action": action,
                                                "ego_motion": motion[None].astype(np.float32), **past}, timings)
-            self.rollout.push(step_features, state["agent_anchor"][0].astype(np.float64), token_mask, step_pose,
+            self.rollout.push(step_features, state["agent_anchor"][0].astype(np.float64), rollout_mask, step_pose,
                               step_time)
             step_pose, step_time = compose_pose(step_pose, motion), step_time + cfg.dt
             status = next_ego_status(action[0], motion, status[0], cfg)[None]
             state = {"agent_anchor": dream["next_agent_anchor"], "agent_feature": dream["next_agent_feature"],
-                     "agent_score": dream["next_agent_score"], "agent_mask": current["agent_mask"],
+                     "agent_score": dream["next_agent_score"], "agent_mask": agent_mask,
                      "map_anchor": dream["next_map_anchor"], "map_feature": dream["next_map_feature"],
                      "map_score": dream["next_map_score"], "map_mask": current["map_mask"],
                      "ego_feature": dream["next_ego_feature"]}
@@ -177,7 +190,11 @@ class Pipeline:
             step_features = np.concatenate([fmp["planner_agent_feature"][0], fmp["planner_map_feature"][0],
                                             fmp["planner_ego_feature"]], axis=0)
             action = fmp["action"]
-            future.append({**dream, **fmp, "features": step_features})
+            out = {**dream, **fmp, "features": step_features}
+            if fast is not None:
+                carried = gia_carry(carried, motion, cfg.dt)
+                out = fast.expand(out, top, carried, base["planner_agent_feature"][0], frame.agents.score)
+            future.append(out)
             poses.append(relative_pose(pose, step_pose))
         rollout_wall = time.perf_counter() - rollout_start
         rollout_host = rollout_wall - timings["dreamer_step"] - timings["future_planner"]

@@ -27,7 +27,6 @@ import numpy as np
 from .checks import check_frame, check_rollout, check_selection
 from .config import ModelConfig
 from .errors import ConcurrentUseError, FrameError, RuntimeFault
-from .fastpath import TopKRunner
 from .frames import AgentSet, Frame, MapSet, stack_sets
 from .geometry import to_parent
 from .manifest import Manifest, load_manifest
@@ -92,10 +91,12 @@ def _exclusive(method):
 class Runtime:
     """The frame loop plus trajectory selection over any stage runner (onnxruntime or PyTorch)."""
 
-    def __init__(self, cfg: ModelConfig, runner: StageRunner, manifest: Manifest | None = None):
+    def __init__(self, cfg: ModelConfig, runner: StageRunner, manifest: Manifest | None = None,
+                 fast_k: int | None = None):
+        """``fast_k``: the rollout runs on the top-K agent slots (the runner's dreamer and FMP take K)."""
         self.cfg = cfg
         self.manifest = manifest
-        self.pipeline = Pipeline(cfg, runner)
+        self.pipeline = Pipeline(cfg, runner, fast_k)
         self._busy = threading.Lock()
         self._boxes = BoxPool()  # fcl objects of the trajectory selection, reused every frame
         self._fault_reset: str | None = None  # why the cache was reset after a failed step (reported once)
@@ -110,10 +111,8 @@ class Runtime:
         ``arena=True`` turns on onnxruntime's memory arena and memory patterns (more memory).
         """
         manifest = load_manifest(path)
-        runner: StageRunner = OrtRunner(manifest, precision, threads, arena, fast=fast_path)
-        if fast_path:
-            runner = TopKRunner(runner, manifest.config, manifest.fast_config.num_agents)
-        return cls(manifest.config, runner, manifest)
+        runner = OrtRunner(manifest, precision, threads, arena, fast=fast_path)
+        return cls(manifest.config, runner, manifest, manifest.fast_config.num_agents if fast_path else None)
 
     @_exclusive
     def reset(self) -> None:

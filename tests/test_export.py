@@ -199,3 +199,27 @@ def test_long_attention_is_exported_in_query_blocks_with_the_same_output(tmp_pat
                                                                        keep.numpy()))))[0]
     with torch.no_grad():
         np.testing.assert_allclose(got, attn(x, x, x, keep).numpy(), atol=1e-5)
+
+
+def test_fast_path_export_validates_its_k_slot_graphs_and_the_runtime_runs_it(tmp_path):
+    """--fast-topk: the K-slot graphs are exported, rung 1 compares them with the K-slot PyTorch
+    modules on a real fast rollout's inputs (exactly, fp32), and Runtime(fast_path=True) runs it."""
+    from sparseworld.runtime.frames import build_frame, keyframe_steps
+    from sparseworld.runtime.runtime import Runtime
+    from sparseworld.runtime.scenes import load_scene
+
+    k = 16
+    result = export_artifacts(CFG, build_stages(CFG, seed=0), tmp_path, [NUSCENES], {"random_init": 0},
+                              val_scenes=1, val_frames=3, fast_topk=k, log=lambda s: None)
+    assert result.passed, result.table
+    manifest = load_manifest(tmp_path)
+    fast = manifest.data["validation"]["fast-fp32"]
+    assert fast["passed"]
+    for stage in ("dreamer_step", "future_planner"):
+        assert fast["stages"][stage]["max_abs"] <= 1e-4 and fast["stages"][stage]["min_cosine"] >= 0.99999
+        assert manifest.data["fast_path"]["stages"]["fp32"][stage]["inputs"][0]["shape"][1] == k
+    rt = Runtime.from_artifacts(tmp_path, threads=1, fast_path=True)
+    scene = load_scene(sorted(NUSCENES.glob("*.pkl"))[0])
+    for step in keyframe_steps(scene)[:2]:
+        r = rt.step(build_frame(scene, int(step), CFG.frame_config(ground_truth=False)))
+        assert np.isfinite(r.plan).all() and r.forecast_agents.anchors.shape[1] == CFG.num_agents

@@ -12,7 +12,7 @@ from conftest import BLOCK_TORCH, NUSCENES, NUSCENES_0061
 from sparseworld.runtime import FrameError, load_scene
 from sparseworld.runtime.config import get_config
 from sparseworld.runtime.frames import build_frame, keyframe_steps
-from sparseworld.runtime.geometry import invert_pose, to_local, transform_anchors
+from sparseworld.runtime.geometry import to_local
 from sparseworld.runtime.imq import InstanceMemoryQueue
 from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.safety import THETA, ego_boxes, sav_vectors, box_object, signed_distance
@@ -225,7 +225,6 @@ def _fast_runner(stages, k):
 
 def test_fast_path_equals_the_full_rollout_when_k_covers_the_occupied_slots(tiny_artifacts):
     from sparseworld.models.runner import TorchRunner
-    from sparseworld.runtime.fastpath import TopKRunner
     from sparseworld.runtime.rollout import Pipeline
 
     stages = tiny_artifacts[1]
@@ -233,7 +232,7 @@ def test_fast_path_equals_the_full_rollout_when_k_covers_the_occupied_slots(tiny
     frames = [build_frame(scene, int(s), CFG.frame_config(ground_truth=False)) for s in keyframe_steps(scene)[:4]]
     k = max(f.agents.count for f in frames) + 2
     assert k < A
-    full, fast = Pipeline(CFG, TorchRunner(stages)), Pipeline(CFG, TopKRunner(_fast_runner(stages, k), CFG, k))
+    full, fast = Pipeline(CFG, TorchRunner(stages)), Pipeline(CFG, _fast_runner(stages, k), fast_k=k)
     for frame in frames:
         a, b = full.step(frame), fast.step(frame)
         mask = frame.agents.mask
@@ -241,21 +240,31 @@ def test_fast_path_equals_the_full_rollout_when_k_covers_the_occupied_slots(tiny
         np.testing.assert_allclose(a.refined_plan["plan"], b.refined_plan["plan"], atol=1e-4)
 
 
-def test_fast_path_carries_left_out_slots_by_gia(tiny_artifacts):
-    from sparseworld.models.inputs import example_inputs
-    from sparseworld.runtime.fastpath import TopKRunner
+def test_fast_path_carries_left_out_slots_at_constant_velocity(tiny_artifacts):
+    """A slot outside the top K keeps its feature and score, and its forecast, carried into the
+    current ego frame, is its box moved at its own velocity: x + (j + 1) dt v at step j."""
+    from sparseworld.runtime.rollout import Pipeline
 
     stages = tiny_artifacts[1]
-    feeds = {k: v.numpy() for k, v in example_inputs("dreamer_step", CFG, seed=4, fill=1.0).items()}
-    k = 8
-    out = TopKRunner(_fast_runner(stages, k), CFG, k).run("dreamer_step", feeds)
-    rank = np.argsort(-feeds["agent_score"][0], kind="stable")
-    left_out = np.sort(rank[k:])
-    anchor = feeds["agent_anchor"][0, left_out].astype(np.float64)
-    anchor[:, :2] += anchor[:, 8:10] * CFG.dt
-    expected = transform_anchors(anchor, invert_pose(feeds["ego_motion"][0].astype(np.float64)))
-    np.testing.assert_allclose(out["next_agent_anchor"][0, left_out], expected, atol=1e-5)
-    np.testing.assert_array_equal(out["next_agent_feature"][0, left_out], feeds["agent_feature"][0, left_out])
+    scene = load_scene(NUSCENES_0061)
+    frame = build_frame(scene, 50, CFG.frame_config(ground_truth=False))
+    k = 4
+    assert frame.agents.count > k
+    r = Pipeline(CFG, _fast_runner(stages, k), fast_k=k).step(frame)
+    a = frame.agents
+    rank = np.where(a.mask, a.score, -1.0)
+    left = np.sort(np.argsort(-rank, kind="stable")[k:])
+    left = left[a.mask[left]]
+    assert len(left)
+    x, v = a.anchors[left, :2].astype(np.float64), a.anchors[left, 8:10].astype(np.float64)
+    for j in range(CFG.future_steps):
+        np.testing.assert_allclose(r.forecast_agent_anchor[j, left, :2], x + (j + 1) * CFG.dt * v, atol=1e-4)
+        np.testing.assert_allclose(r.forecast_agent_anchor[j, left, 6:10], a.anchors[left, 6:10], atol=1e-5)
+        np.testing.assert_array_equal(r.future[j]["next_agent_feature"][0, left], r.base["planner_agent_feature"][0, left])
+        np.testing.assert_array_equal(r.future[j]["next_agent_score"][0, left], a.score[left])
+        held = r.future[j]["next_agent_anchor"][0, left, None, None, :2]  # no motion of their own: they hold
+        np.testing.assert_array_equal(r.future[j]["motion"][0, left], np.broadcast_to(held, (len(left), *r.future[j]["motion"].shape[2:])))
+        assert r.future[j]["features"].shape == (N, D)
 
 
 def test_fcl_objects_are_reused_from_frame_to_frame():
