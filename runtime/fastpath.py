@@ -5,10 +5,11 @@ occupied agent slots (fixed K, so the graphs keep static shapes; empty slots ran
 order kept). The f-step rollout then runs in K-slot space: its state, its rollout cache
 (seeded with those slots' history) and the dreamer and FMP graphs exported for K agent slots
 (same weights). Each step's outputs are expanded back to every slot once
-(:meth:`TopKSlots.expand`): slots left out are carried forward by Global Instance Alignment
-alone (constant velocity and ego motion, on the host in float64), their features and scores
-stay as they were, and the FMP gives them no motion of their own (their motion holds their
-position). Export validates this path at task level.
+(:meth:`TopKSlots.expand`): occupied slots left out are carried forward by Global Instance
+Alignment alone (constant velocity and ego motion, on the host in float64; empty slots keep
+their padding), their features and scores stay as they were, and the FMP gives them no
+motion of their own (their motion holds their position). Export validates this path at task
+level.
 """
 from __future__ import annotations
 
@@ -68,15 +69,9 @@ class TopKSlots:
                 "planner_agent_feature": feature[None].copy(),
                 "motion": np.repeat(here, modes * steps, axis=1).reshape(1, a, modes, steps, 2),
                 "motion_score": np.full((1, a, modes), 1.0 / modes, np.float32)}
-        out = {}
-        for name, value in step.items():
-            if name in _CARRIED:
-                full[name][:, top] = value
-                out[name] = full[name]
-            elif name == "features":
-                agents = feature.copy()
-                agents[top] = value[: self.k]
-                out[name] = np.concatenate([agents, value[self.k:]])
-            else:
-                out[name] = value
+        out = dict(step)
+        for name in _CARRIED:
+            full[name][:, top] = step[name]
+            out[name] = full[name]
+        out["features"] = np.concatenate([full["planner_agent_feature"][0], step["features"][self.k:]])
         return out

@@ -157,6 +157,7 @@ class Pipeline:
             state = fast.gather(state, top)
             step_features, rollout_mask = features[tokens], token_mask[tokens]
             carried = frame.agents.anchors.astype(np.float64)  # left-out slots, moved by GIA step by step
+            left_out = np.setdiff1d(np.flatnonzero(frame.agents.mask), top)  # occupied ones (empty slots stay)
         else:
             tokens, step_features, rollout_mask = None, features, token_mask
         agent_mask = state["agent_mask"]
@@ -192,7 +193,8 @@ class Pipeline:
             action = fmp["action"]
             out = {**dream, **fmp, "features": step_features}
             if fast is not None:
-                carried = gia_carry(carried, motion, cfg.dt)
+                if len(left_out):
+                    carried[left_out] = gia_carry(carried[left_out], motion, cfg.dt)
                 out = fast.expand(out, top, carried, base["planner_agent_feature"][0], frame.agents.score)
             future.append(out)
             poses.append(relative_pose(pose, step_pose))

@@ -191,16 +191,19 @@ def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[E
                seps: list[np.ndarray] | None = None) -> np.ndarray:
     """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box of any forecast at step t? One
     python-fcl broadphase manager per step holds the agents of every forecast that may touch
-    any of the C trajectories (``seps``: per forecast, separations ``[C, P, K]``, if made already)."""
+    one of the C ego boxes, and each ego box that may touch one of them is checked against it
+    (``seps``: per forecast, separations ``[C, P, K]``, if made already)."""
     egos = egos.reshape(-1, *egos.shape[-2:])
-    near = [near_mask(egos, f.boxes, f.mask, 0.0, None if seps is None else sep)
-            for f, sep in zip(forecasts, seps or [None] * len(forecasts))]
+    seps = seps or [separation(egos, f.boxes) for f in forecasts]
+    near = [f.mask & (sep < _NEAR_SLACK) for f, sep in zip(forecasts, seps)]  # [C, P, K] per forecast
+    touching = np.any([n.any(axis=2) for n in near], axis=0)  # [C, P]
     hit = np.zeros(egos.shape[:2], bool)
-    for t in np.flatnonzero(np.any([n.any(axis=1) for n in near], axis=0)):
+    for t in np.flatnonzero(touching.any(axis=0)):
         manager = fcl.DynamicAABBTreeCollisionManager()
-        manager.registerObjects([f.object(t, k) for f, n in zip(forecasts, near) for k in np.flatnonzero(n[t])])
+        manager.registerObjects([f.object(t, k) for f, n in zip(forecasts, near)
+                                 for k in np.flatnonzero(n[:, t].any(axis=0))])
         manager.setup()
-        for c in range(len(egos)):
+        for c in np.flatnonzero(touching[:, t]):
             data = fcl.CollisionData()
             manager.collide(ego_objects[c][t], data, fcl.defaultCollisionCallback)
             hit[c, t] = data.result.is_collision
