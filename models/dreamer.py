@@ -68,8 +68,8 @@ class SparseDreamer(nn.Module):
     def forward(self, agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
                 map_mask, ego_feature, action, ego_motion, past_feature, past_mask, past_time, past_pose):
         cfg = self.cfg
-        b, a, m = agent_anchor.shape[0], cfg.num_agents, cfg.num_map
-        n, d = a + m + 1, cfg.embed_dims
+        a, m = cfg.num_agents, cfg.num_map
+        n = a + m + 1
         # Global Instance Alignment: pre-project the current instances into the next ego frame
         agents_gia = align_agents(agent_anchor, ego_motion, cfg.dt)  # [B, A, 11]
         map_gia = align_map(map_anchor, ego_motion)  # [B, M, 2Q]

@@ -74,7 +74,7 @@ class PlannerCore(nn.Module):
         """Returns tokens ``[B, N, D]`` after the layers. ``ctx_*``: ``[B, L, N, D]``, ``[B, L, A, 11]``, ``[B, L, N]``."""
         cfg = self.cfg
         b, a, m = agent_anchor.shape[0], cfg.num_agents, cfg.num_map
-        n, d = a + m + 1, cfg.embed_dims
+        d = cfg.embed_dims
         ego_pos = self.agent_pos(ego_anchor(cfg, ego_status[:, 0:2]))[:, None]  # [B, 1, D]
         pos = torch.cat([self.agent_pos(agent_anchor), self.map_pos(map_anchor), ego_pos], 1)  # [B, N, D]
         x = torch.cat([agent_feature, map_feature, ego_feature[:, None]], 1)  # [B, N, D]
