@@ -256,6 +256,33 @@ def _map_elements(scene: Scene, pose: np.ndarray, cfg: FrameConfig) -> tuple[np.
     return points[keep], cls_of_feature[chosen][source][keep]
 
 
+_PATCH_TOLERANCE = 1e-3  # m: a polyline this close to the patch edge counts as inside (float32 ends)
+
+
+def map_in_patch(m: MapSet, pose: np.ndarray, bounds: tuple[float, float, float, float]) -> MapSet:
+    """Map elements (current frame) as the ego at ``pose`` would see them: those leaving its
+    patch cut to it and resampled (several pieces if they leave and re-enter), the rest as they are."""
+    slots = np.flatnonzero(m.mask)
+    n = m.points.shape[1]
+    local = to_local(m.points[slots], pose)  # [K, n, 2]
+    x_min, x_max, y_min, y_max = bounds
+    tol = _PATCH_TOLERANCE
+    inside = ((local[..., 0] >= x_min - tol) & (local[..., 0] <= x_max + tol)
+              & (local[..., 1] >= y_min - tol) & (local[..., 1] <= y_max + tol)).all(axis=1)
+    cut = np.flatnonzero(~inside)
+    start, end, piece, source = clip_polylines(local[cut].reshape(-1, 2), np.arange(len(cut) + 1) * n, bounds)
+    pieces, length = resample_pieces(start, end, piece, n)
+    keep = length > 0
+    src = np.concatenate([slots[inside], slots[cut][source[keep]]])
+    pts = np.concatenate([m.points[slots[inside]], to_parent(pieces[keep], pose).astype(np.float32)])
+    order = np.argsort(src, kind="stable")[:len(m.mask)]  # slot order = score order; pieces follow their element
+    k = len(order)
+    points = np.zeros_like(m.points)
+    cls, score, mask = np.zeros_like(m.cls), np.zeros_like(m.score), np.zeros_like(m.mask)
+    points[:k], cls[:k], score[:k], mask[:k] = pts[order], m.cls[src[order]], m.score[src[order]], True
+    return MapSet(points, cls, score, mask, m.dropped + len(src) - k)
+
+
 def _has_long_segment(scene: Scene, reach: float) -> np.ndarray:
     """Per map feature: does it have a segment longer than ``reach`` (may cross the range)?"""
     seg = np.linalg.norm(np.diff(scene.map_points, axis=0), axis=1)

@@ -358,3 +358,26 @@ def test_rollout_cache_starts_from_the_re_associated_history():
     for name in ("past_feature", "past_mask", "past_time", "past_pose", "past_agent_anchor"):
         np.testing.assert_array_equal(feeds[name], hist[name], err_msg=name)
     assert feeds["past_feature"][0, -1, :2, 0].tolist() == [22, 11]
+
+
+def test_forecast_map_is_cut_to_the_patch_at_the_predicted_ego_pose(tiny_artifacts):
+    """Every forecast map point lies in the map patch the ego will have at the predicted pose of
+    its horizon; elements reaching out of it are cut (so at least one changes on a moving ego)."""
+    from sparseworld.runtime.runtime import Runtime
+
+    rt = Runtime.from_artifacts(tiny_artifacts[0], threads=1)
+    scene = load_scene(NUSCENES_0061)
+    fcfg = CFG.frame_config(ground_truth=False)
+    x_min, x_max, y_min, y_max = fcfg.map_range
+    changed = 0
+    for step in keyframe_steps(scene, fcfg)[:3]:
+        frame = build_frame(scene, int(step), fcfg)
+        r = rt.step(frame)
+        for j, pose in enumerate(r.future_pose):
+            fm = r.forecast_map
+            local = to_local(fm.points[j][fm.mask[j]], pose)
+            assert ((local[..., 0] >= x_min - 1e-3) & (local[..., 0] <= x_max + 1e-3)
+                    & (local[..., 1] >= y_min - 1e-3) & (local[..., 1] <= y_max + 1e-3)).all()
+            changed += int(fm.mask[j].sum() != frame.map.mask.sum()
+                           or np.abs(fm.points[j][fm.mask[j]] - frame.map.points[frame.map.mask]).max() > 0.05)
+    assert changed > 0

@@ -21,16 +21,14 @@ from typing import Callable
 import numpy as np
 
 from sparseworld.runtime.errors import FrameError
-from sparseworld.runtime.frames import AgentSet, Frame, FrameConfig, MapSet, stack_sets
-from sparseworld.runtime.geometry import to_local, to_parent, transform_anchors
-from sparseworld.runtime.polylines import clip_polylines, resample_pieces
+from sparseworld.runtime.frames import AgentSet, Frame, FrameConfig, MapSet, map_in_patch, stack_sets
+from sparseworld.runtime.geometry import to_parent, transform_anchors
 from sparseworld.runtime.predictions import MotionForecast, Prediction, decode_boxes, plan_from
 from sparseworld.runtime.spec import AGENT_ANCHOR_FIELDS, FORECAST_STEPS, KEYFRAME_DT, MOTION_STEPS, PLAN_STEPS
 
 Predictor = Callable[[Frame], Prediction]
 
 _XY = [AGENT_ANCHOR_FIELDS.index("x"), AGENT_ANCHOR_FIELDS.index("y")]
-_PATCH_TOLERANCE = 1e-3  # m: a polyline this close to the patch edge counts as inside (float32 ends)
 
 
 def copy_paste(frame: Frame, cfg: FrameConfig = FrameConfig()) -> Prediction:
@@ -92,28 +90,5 @@ def _moved_map(m: MapSet, pose: np.ndarray) -> MapSet:
 
 def _projected_map(frame: Frame, cfg: FrameConfig) -> MapSet:
     poses = _future_poses(frame)
-    return stack_sets([_map_in_patch(frame.map, poses[h], cfg.map_range) for h in range(FORECAST_STEPS)])
+    return stack_sets([map_in_patch(frame.map, poses[h], cfg.map_range) for h in range(FORECAST_STEPS)])
 
-
-def _map_in_patch(m: MapSet, pose: np.ndarray, bounds: tuple[float, float, float, float]) -> MapSet:
-    """Map elements (current frame) as the ego at ``pose`` would see them: those leaving its
-    patch cut to it and resampled (several pieces if they leave and re-enter), the rest as they are."""
-    slots = np.flatnonzero(m.mask)
-    n = m.points.shape[1]
-    local = to_local(m.points[slots], pose)  # [K, n, 2]
-    x_min, x_max, y_min, y_max = bounds
-    tol = _PATCH_TOLERANCE
-    inside = ((local[..., 0] >= x_min - tol) & (local[..., 0] <= x_max + tol)
-              & (local[..., 1] >= y_min - tol) & (local[..., 1] <= y_max + tol)).all(axis=1)
-    cut = np.flatnonzero(~inside)
-    start, end, piece, source = clip_polylines(local[cut].reshape(-1, 2), np.arange(len(cut) + 1) * n, bounds)
-    pieces, length = resample_pieces(start, end, piece, n)
-    keep = length > 0
-    src = np.concatenate([slots[inside], slots[cut][source[keep]]])
-    pts = np.concatenate([m.points[slots[inside]], to_parent(pieces[keep], pose).astype(np.float32)])
-    order = np.argsort(src, kind="stable")[:len(m.mask)]  # slot order = score order; pieces follow their element
-    k = len(order)
-    points = np.zeros_like(m.points)
-    cls, score, mask = np.zeros_like(m.cls), np.zeros_like(m.score), np.zeros_like(m.mask)
-    points[:k], cls[:k], score[:k], mask[:k] = pts[order], m.cls[src[order]], m.score[src[order]], True
-    return MapSet(points, cls, score, mask, m.dropped + len(src) - k)
