@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = manifest.config
     machine = machine_info()
     print("[bench] matmul peaks ...", file=sys.stderr)
-    peaks = matmul_peaks(args.threads)
+    before = matmul_peaks(args.threads)
     if "dense-runtime" in args.backends:
         from sparseworld.bench.dense import export_dense
         (args.out / "dense").mkdir(exist_ok=True)
@@ -126,12 +126,17 @@ def run(args: argparse.Namespace) -> int:
     for backend in args.backends:
         folder = args.out / "dense" if backend == "dense-runtime" else args.artifacts
         results[backend] = summarise(_worker(backend, folder, scene, args, args.out))
+    # this machine's speed drifts: the peak is the best of a probe before and one after the backends
+    print("[bench] matmul peaks again ...", file=sys.stderr)
+    after = matmul_peaks(args.threads)
+    peaks = {k: max(before[k], after[k]) for k in before}
     sweeps = None
     if not args.no_sweeps:
         from sparseworld.bench.sweeps import run_sweeps
         sweeps = run_sweeps(cfg, args.threads, log=lambda s: print(s, file=sys.stderr))
     flops = stage_flops(cfg)
-    report = {"machine": machine, "matmul_peak_gflops": peaks, "config": cfg.to_dict(),
+    report = {"machine": machine, "matmul_peak_gflops": peaks,
+              "matmul_peak_probes_gflops": {"before": before, "after": after}, "config": cfg.to_dict(),
               "settings": {"frames": args.frames, "warmup": args.warmup, "threads": args.threads,
                            "scene": str(scene), "artifacts": str(args.artifacts),
                            "fast_path_topk": (manifest.data.get("fast_path") or {}).get("topk_agents")},

@@ -34,7 +34,7 @@ def machine_info() -> dict:
             "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_CORETYPE") if k in os.environ}}
 
 
-def _best_rate(fn, flops: float, repeats: int = 5) -> float:
+def _best_rate(fn, flops: float, repeats: int = 20) -> float:
     fn()  # warm-up
     best = min(_timed(fn) for _ in range(repeats))
     return flops / best / 1e9

@@ -51,9 +51,11 @@ def write_report(report: dict, out: Path) -> Path:
     lines += ["## Ratios inside this run (row / column, medians)", ""]
     rows = [[k, _fmt(v["IGT"], 2), _fmt(v["IM"], 2)] for k, v in report["ratios"].items()]
     lines += [_md_table(["pair", "IGT ratio", "IM ratio"], rows), ""]
-    peaks = report["matmul_peak_gflops"]
-    lines += ["## Roofline", "", "Matrix-multiply peaks measured in this run (GFLOP/s, 1024^3): "
-              + ", ".join(f"{k} {v:.0f}" for k, v in peaks.items()) + ".", ""]
+    peaks, probes = report["matmul_peak_gflops"], report["matmul_peak_probes_gflops"]
+    lines += ["## Roofline", "", "Matrix-multiply peaks measured in this run (GFLOP/s, 1024^3, the better of a probe "
+              "before and one after the backends): " + ", ".join(
+                  f"{k} {v:.0f} ({probes['before'][k]:.0f} / {probes['after'][k]:.0f})" for k, v in peaks.items())
+              + ".", ""]
     rows = [[res[b]["label"], stage, _fmt(v["gflops"]), v["peak"], _fmt(v["percent_of_peak"])]
             for b, row in report["roofline"].items() for stage, v in row.items()]
     lines += [_md_table(["backend", "stage", "achieved GFLOP/s", "peak used", "% of peak"], rows), ""]

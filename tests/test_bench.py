@@ -50,6 +50,8 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
         report["results"]["pytorch-eager"]["memory_mb"]["after_load"]
     assert "runtime-fp32 / pytorch-eager" in report["ratios"]
     assert report["matmul_peak_gflops"]["ort_fp32"] > 0 and report["machine"]["cores"] >= 1
+    probes = report["matmul_peak_probes_gflops"]
+    assert report["matmul_peak_gflops"]["ort_fp32"] == max(probes["before"]["ort_fp32"], probes["after"]["ort_fp32"])
     md = (out / "bench.md").read_text()
     assert "| method | representation | IM (MB) | IPT (ms) | IGT (ms) |" in md and "## Targets" in md
 
