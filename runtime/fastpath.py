@@ -20,7 +20,7 @@ import numpy as np
 from .config import ModelConfig
 from .geometry import invert_pose, transform_anchors
 
-# outputs of the dreamer and the FMP with an agent axis (axis 1), and what a left-out slot gets
+# the dreamer and FMP outputs with an agent axis (axis 1): expanded to every slot
 _CARRIED = ("next_agent_anchor", "next_agent_feature", "next_agent_score", "planner_agent_feature", "motion",
             "motion_score")
 
