@@ -23,20 +23,11 @@ import contextlib
 import io
 import json
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-
-def _median_ms(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
+from sparseworld.bench.measure import median_ms
 
 
 def _reference(q, k, v, keep):
@@ -81,7 +72,7 @@ def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int 
 
     with torch.no_grad():
         got = sdpa(tq, tk, tv, tkeep).numpy()
-        out["torch-sdpa"] = {"ms": _median_ms(lambda: sdpa(tq, tk, tv, tkeep), repeats),
+        out["torch-sdpa"] = {"ms": median_ms(lambda: sdpa(tq, tk, tv, tkeep), repeats),
                              "max_err": float(np.abs(got - ref).max())}
 
     class Graph(torch.nn.Module):
@@ -103,7 +94,7 @@ def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int 
             sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         feeds = dict(zip([i.name for i in sess.get_inputs()], (q, k, v, keep)))
         got = sess.run(None, feeds)[0]
-        out[name] = {"ms": _median_ms(lambda: sess.run(None, feeds), repeats), "max_err": float(np.abs(got - ref).max())}
+        out[name] = {"ms": median_ms(lambda: sess.run(None, feeds), repeats), "max_err": float(np.abs(got - ref).max())}
 
     packed = [x.transpose(0, 2, 1, 3).reshape(1, tokens, heads * head_dims) for x in (q, k, v)]
     for name, masked in (("ort-mha-masked", True), ("ort-mha-unmasked", False)):
@@ -114,7 +105,7 @@ def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int 
             feeds["m"] = keep.astype(np.int32)
         got = sess.run(None, feeds)[0].reshape(1, tokens, heads, head_dims).transpose(0, 2, 1, 3)
         want = ref if masked else _reference(q, k, v, np.ones_like(keep))
-        out[name] = {"ms": _median_ms(lambda: sess.run(None, feeds), repeats),
+        out[name] = {"ms": median_ms(lambda: sess.run(None, feeds), repeats),
                      "max_err": float(np.abs(got - want).max())}
     return out
 

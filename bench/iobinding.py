@@ -9,19 +9,11 @@ same outputs. The runtime's default session settings, ``--threads`` intra-op thr
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
 
-
-def _median_ms(fn, calls: int) -> float:
-    times = []
-    for _ in range(calls):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
+from sparseworld.bench.measure import median_ms
 
 
 def compare(path: Path, threads: int = 2, rounds: int = 3, calls: int = 10) -> dict[str, float]:
@@ -48,8 +40,8 @@ def compare(path: Path, threads: int = 2, rounds: int = 3, calls: int = 10) -> d
             raise AssertionError(f"{path.name}: output {name} differs under IO binding")
     plain, bound = [], []
     for _ in range(rounds):
-        plain.append(_median_ms(lambda: sess.run(names, feeds), calls))
-        bound.append(_median_ms(lambda: sess.run_with_iobinding(binding), calls))
+        plain.append(median_ms(lambda: sess.run(names, feeds), calls, warmup=0))
+        bound.append(median_ms(lambda: sess.run_with_iobinding(binding), calls, warmup=0))
     run_ms, io_ms = float(np.median(plain)), float(np.median(bound))
     return {"run_ms": run_ms, "iobinding_ms": io_ms, "ratio": io_ms / run_ms}
 

@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import os
 import platform
-import time
 from importlib.metadata import version
 
 import numpy as np
+
+from sparseworld.bench.measure import call_seconds
 
 _FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 
@@ -36,14 +37,8 @@ def machine_info() -> dict:
 
 def _best_rate(fn, flops: float, repeats: int = 20) -> float:
     fn()  # warm-up
-    best = min(_timed(fn) for _ in range(repeats))
+    best = min(call_seconds(fn) for _ in range(repeats))
     return flops / best / 1e9
-
-
-def _timed(fn) -> float:
-    t = time.perf_counter()
-    fn()
-    return time.perf_counter() - t
 
 
 def matmul_peaks(threads: int, n: int = 1024) -> dict[str, float]:

@@ -8,13 +8,11 @@ warm-up call. Growth exponents are least-squares slopes in log-log space.
 from __future__ import annotations
 
 import tempfile
-import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 
-from sparseworld.bench.measure import growth_exponent
+from sparseworld.bench.measure import growth_exponent, median_ms
 from sparseworld.runtime.config import ModelConfig
 
 AGENT_POINTS = ((100, 50), (300, 75), (900, 100), (1800, 200))  # (agent slots, map slots)
@@ -40,13 +38,7 @@ def _stage_ms(cfg: ModelConfig, folder: Path, threads: int, repeats: int) -> dic
             export_stage(STAGE_CLASSES[stage](cfg).eval(), cfg, path)
         sess = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
         feeds = {k: v.numpy() for k, v in example_inputs(stage, cfg).items()}
-        sess.run(None, feeds)
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            sess.run(None, feeds)
-            times.append((time.perf_counter() - t) * 1e3)
-        out[stage] = float(np.median(times))
+        out[stage] = median_ms(lambda: sess.run(None, feeds), repeats)
     return out
 
 

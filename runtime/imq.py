@@ -175,12 +175,12 @@ class RolloutCache:
         current frame's slot order (features and masks as fed, anchors in their own ego frames);
         ``tokens``: only these of the history's tokens (the fast path's K agent slots first)."""
         m, a = self.capacity, self.cfg.num_agents
-        past_feature, past_mask = history.past_feature[0], history.past_mask[0]
-        if tokens is not None:
-            past_feature, past_mask = past_feature[:, tokens], past_mask[:, tokens]
         # the first copy only: a position of the second is read only after a push wrote it
-        self.feature[0, :m] = past_feature
-        self.mask[0, :m] = past_mask
+        if tokens is None:
+            self.feature[0, :m], self.mask[0, :m] = history.past_feature[0], history.past_mask[0]
+        else:  # gathered straight into the ring, no temporary
+            np.take(history.past_feature[0], tokens, axis=1, out=self.feature[0, :m])
+            np.take(history.past_mask[0], tokens, axis=1, out=self.mask[0, :m])
         self.present[:] = False
         for j, i, idx in history.aligned:
             slots = idx[:history.cfg.num_agents]

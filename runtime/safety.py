@@ -155,7 +155,12 @@ def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: flo
     any of the ego trajectories (see :func:`separation`; ``sep``: its value, if computed).
     No pair closer than ``margin`` is left out."""
     sep = separation(ego, agents) if sep is None else sep
-    return mask & (sep < margin + _NEAR_SLACK).any(axis=0)
+    return _near_each(sep, mask, margin).any(axis=0)
+
+
+def _near_each(sep: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
+    """``[C, P, K]``: per ego trajectory, the agent boxes whose separation ``sep`` may be within ``margin``."""
+    return mask & (sep < margin + _NEAR_SLACK)
 
 
 class Obstacles:
@@ -195,7 +200,7 @@ def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[E
     (``seps``: per forecast, separations ``[C, P, K]``, if made already)."""
     egos = egos.reshape(-1, *egos.shape[-2:])
     seps = seps or [separation(egos, f.boxes) for f in forecasts]
-    near = [f.mask & (sep < _NEAR_SLACK) for f, sep in zip(forecasts, seps)]  # [C, P, K] per forecast
+    near = [_near_each(sep, f.mask, 0.0) for f, sep in zip(forecasts, seps)]  # [C, P, K] per forecast
     touching = np.any([n.any(axis=2) for n in near], axis=0)  # [C, P]
     hit = np.zeros(egos.shape[:2], bool)
     for t in np.flatnonzero(touching.any(axis=0)):
