@@ -18,11 +18,12 @@ from dataclasses import replace
 import numpy as np
 
 from .config import ModelConfig
+from .contracts import CONTRACTS
 from .geometry import invert_pose, transform_anchors
+from .manifest import FAST_STAGES
 
-# the dreamer and FMP outputs with an agent axis (axis 1): expanded to every slot
-_CARRIED = ("next_agent_anchor", "next_agent_feature", "next_agent_score", "planner_agent_feature", "motion",
-            "motion_score")
+# the dreamer and FMP outputs with an agent axis (axis 1, per the contracts): expanded to every slot
+_CARRIED = tuple(t.name for stage in FAST_STAGES for t in CONTRACTS[stage].outputs if len(t.shape) > 1 and t.shape[1] == "A")
 
 
 def gia_carry(anchors: np.ndarray, motion: np.ndarray, dt: float) -> np.ndarray:
@@ -63,7 +64,7 @@ class TopKSlots:
         anchors; ``feature [A, D]`` and ``score [A]``: the current frame's)."""
         cfg = self.cfg
         a, modes, steps = cfg.num_agents, cfg.motion_modes, cfg.motion_steps
-        here = carried[:, None, 0:2].astype(np.float32)  # np.repeat: ~15x faster than copying a broadcast
+        here = carried[:, None, 0:2].astype(np.float32)  # np.repeat: much faster than copying a broadcast
         full = {"next_agent_anchor": carried[None].astype(np.float32), "next_agent_feature": feature[None].copy(),
                 "next_agent_score": score[None].astype(np.float32),
                 "planner_agent_feature": feature[None].copy(),

@@ -27,10 +27,10 @@ def session_options(threads: int | None = None, arena: bool = False) -> ort.Sess
     opts.enable_mem_pattern = arena
     opts.log_severity_level = 3
     # denormals flushed to zero: masked attention keys (bias -1e9) otherwise drive the int8 and
-    # fp32 kernels into slow denormal arithmetic (fast-path dreamer call 36 -> 26 ms, replayed)
+    # fp32 kernels into slow denormal arithmetic
     opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     # each stage has its own intra-op pool; without this its threads keep spinning after a run
-    # and steal the cores from the next stage (fast-path rollout 334 -> 197 ms in the loop)
+    # and steal the cores from the next stage (figures: README, benchmark section)
     opts.add_session_config_entry("session.force_spinning_stop", "1")
     return opts
 
