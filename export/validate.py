@@ -16,6 +16,8 @@ probability; near ties are counted and reported, not gated), and forecast mAP.
 """
 from __future__ import annotations
 
+import copy
+
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -173,7 +175,7 @@ def _run_sequences(cfg: ModelConfig, runner: StageRunner, sequences: list[list[F
     pipe, out = Pipeline(cfg, runner, fast_k), []
     for frames in sequences:
         pipe.reset()
-        out += [pipe.step(f) for f in frames]
+        out += [copy.deepcopy(pipe.step(f)) for f in frames]  # the pipeline reuses its buffers
     return out
 
 

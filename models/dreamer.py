@@ -6,8 +6,11 @@ re-associated by track id on the host) and itself, with a time embedding and a
 relative-position embedding of each frame's ego pose; (after the first layer)
 cross-attention on the embeddings of the pre-projected anchors; cross-attention on the
 Fourier-embedded action condition; FFN. Heads: confidence and anchor refinement, whose
-last layers start at zero, so that an untrained dreamer forecasts by GIA alone (constant
-velocity plus ego motion).
+last layers start at zero, so that an untrained dreamer forecasts by GIA alone (agents:
+constant velocity plus ego motion; map: ego motion, edge-cut polylines continued into
+the view, ``gia.continue_map``). A map element's confidence is a learned change of its
+current confidence's logit (elements stay as sure as they were unless the decoder learns
+otherwise).
 """
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ from torch import nn
 from sparseworld.runtime.config import ModelConfig
 
 from .encoders import AgentAnchorEncoder, MapAnchorEncoder, ego_anchor
-from .gia import align_agents, align_map
+from .gia import align_agents, align_map, continue_map
 from .layers import FFN, AttentionBlock, FourierEmbed, mlp, slot_attention, slot_context, zero_init
 
 
@@ -53,7 +56,7 @@ class SparseDreamer(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(cfg, anchor_attention=i > 0) for i in range(cfg.decoder_layers))
         self.agent_cls = mlp(d, 1)
         self.agent_reg = _zero_last(mlp(d, 11))
-        self.map_cls = mlp(d, 1)
+        self.map_cls = _zero_last(mlp(d, 1))  # a change of the element's confidence logit
         self.map_reg = _zero_last(mlp(d, 2 * cfg.map_points))
         self.score_bias = nn.Parameter(torch.tensor(3.0))  # initial confidence sigmoid(3) ~ 0.95
 
@@ -72,7 +75,10 @@ class SparseDreamer(nn.Module):
         n = a + m + 1
         # Global Instance Alignment: pre-project the current instances into the next ego frame
         agents_gia = align_agents(agent_anchor, ego_motion, cfg.dt)  # [B, A, 11]
-        map_gia = align_map(map_anchor, ego_motion)  # [B, M, 2Q]
+        q = cfg.map_points
+        map_now = map_anchor.reshape(-1, m, q, 2)
+        map_gia = continue_map(map_now, align_map(map_anchor, ego_motion).reshape(-1, m, q, 2), ego_motion,
+                               cfg.frame_config().map_range).reshape(-1, m, 2 * q)  # [B, M, 2Q]
         ego_next = ego_anchor(cfg, action[:, 0:2])
         pos = torch.cat([self.agent_pos(agents_gia), self.map_pos(map_gia), self.agent_pos(ego_next)[:, None]], 1)
         ones = torch.ones_like(agent_mask[:, :1])
@@ -99,5 +105,6 @@ class SparseDreamer(nn.Module):
         anchor = torch.cat([anchor[..., :6], yaw, anchor[..., 8:]], -1)
         agent_score = torch.sigmoid(self.agent_cls(x_agent)[..., 0] + self.score_bias)
         map_next = map_gia + self.map_reg(x_map)
-        map_score_next = torch.sigmoid(self.map_cls(x_map)[..., 0] + self.score_bias)
+        prior = map_score.clamp(1e-3, 1.0 - 1e-3)
+        map_score_next = torch.sigmoid(self.map_cls(x_map)[..., 0] + torch.log(prior) - torch.log1p(-prior))
         return anchor, x_agent, agent_score, map_next, x_map, map_score_next, x_ego

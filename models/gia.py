@@ -8,7 +8,8 @@ them. In our frames (x forward, y left; see ``runtime/spec.py``), with the next 
   (the paper writes ``ce - V dt`` in its own sign convention), then expressed in the next
   ego frame: ``c' = R(-dyaw) (c_comp - (dx, dy))``; its yaw becomes ``yaw - dyaw`` and its
   velocity rotates with the frame, ``V' = R(-dyaw) V``;
-- map points get the ego motion only: ``p' = R(-dyaw) (p - (dx, dy))``.
+- map points get the ego motion only: ``p' = R(-dyaw) (p - (dx, dy))``; polylines the
+  patch edge cut are then continued straight into the next patch (``continue_map``).
 """
 from __future__ import annotations
 
@@ -40,3 +41,47 @@ def align_map(anchor: torch.Tensor, ego_motion: torch.Tensor) -> torch.Tensor:
     d = ego_motion[:, None, None, 0:2]
     cos, sin = torch.cos(ego_motion[:, None, None, 2:3]), torch.sin(ego_motion[:, None, None, 2:3])
     return _rotate_back(pts - d, cos, sin).reshape(b, m, w)
+
+
+def continue_map(current: torch.Tensor, aligned: torch.Tensor, ego_motion: torch.Tensor,
+                 bounds: tuple[float, float, float, float], edge_tol: float = 0.5, reach: float = 2.0) -> torch.Tensor:
+    """Map GIA's second half: polylines cut by the patch edge continue straight into the view.
+
+    ``current [B, M, Q, 2]``: polylines in the current frame, ``aligned``: the same in the
+    next frame. An end within ``edge_tol`` of the current patch edge (``bounds`` = x_min,
+    x_max, y_min, y_max, as the frame builder cuts the map) that is still inside the next
+    patch is extended along its end segment to the next patch's edge, by at most ``reach``
+    times the ego's displacement, and resampled to Q points evenly spaced by arc length
+    (corners of a bent element are cut by the spacing); the others are left as they are
+    (an ego standing still extends nothing). The map analogue of constant
+    velocity: a lane line the patch cut ahead is expected to go on.
+    """
+    lo, hi = current.new_tensor(bounds[0::2]), current.new_tensor(bounds[1::2])  # (x_min, y_min), (x_max, y_max)
+    ends_now = torch.stack([current[..., 0, :], current[..., -1, :]], -2)  # [B, M, 2, 2] first, last
+    on_edge = (((ends_now - lo).abs() < edge_tol) | ((hi - ends_now).abs() < edge_tol)).any(-1)  # [B, M, 2]
+    ends = torch.stack([aligned[..., 0, :], aligned[..., -1, :]], -2)
+    out = torch.stack([aligned[..., 0, :] - aligned[..., 1, :], aligned[..., -1, :] - aligned[..., -2, :]], -2)
+    out = out / torch.sqrt((out * out).sum(-1, keepdim=True).clamp_min(1e-12))  # unit outward directions
+    inside = ((ends >= lo) & (ends <= hi)).all(-1)
+    flat = out.abs() < 1e-6
+    step = torch.where(flat, torch.ones_like(out), out)
+    to_edge = torch.where(flat, torch.full_like(out, 1e6), torch.where(out > 0, hi - ends, lo - ends) / step)
+    cap = reach * torch.sqrt((ego_motion[:, 0:2] ** 2).sum(-1))[:, None, None]  # [B, 1, 1]
+    length = torch.where(on_edge & inside, torch.minimum(to_edge.min(-1).values.clamp_min(0.0), cap),
+                         torch.zeros_like(cap.expand_as(inside)))  # [B, M, 2]
+    new_ends = ends + length[..., None] * out
+    longer = resample(torch.cat([new_ends[..., 0:1, :], aligned, new_ends[..., 1:2, :]], -2), aligned.shape[-2])
+    return torch.where((length > 0).any(-1)[..., None, None], longer, aligned)
+
+
+def resample(vertices: torch.Tensor, num: int) -> torch.Tensor:
+    """Polylines ``[..., V, 2]`` -> ``num`` points evenly spaced by arc length, ends kept."""
+    # (a clamp, not "+ eps": the ONNX exporter folds a tiny added constant away)
+    seg = torch.sqrt(((vertices[..., 1:, :] - vertices[..., :-1, :]) ** 2).sum(-1).clamp_min(1e-12))  # [..., V-1]
+    cum = torch.cat([torch.zeros_like(seg[..., :1]), seg.cumsum(-1)], -1)  # [..., V]
+    at = cum[..., -1:] * torch.linspace(0.0, 1.0, num, dtype=vertices.dtype)  # [..., num] arc lengths wanted
+    idx = ((cum[..., None, :-1] <= at[..., :, None]).sum(-1) - 1).clamp(0, seg.shape[-1] - 1)  # segment of each
+    frac = ((at - cum.gather(-1, idx)) / seg.gather(-1, idx)).clamp(0.0, 1.0)
+    xy = idx[..., None].expand(*idx.shape, 2)
+    p0, p1 = vertices.gather(-2, xy), vertices.gather(-2, xy + 1)
+    return p0 + frac[..., None] * (p1 - p0)

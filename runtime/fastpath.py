@@ -21,6 +21,7 @@ from .config import ModelConfig
 from .contracts import CONTRACTS
 from .geometry import invert_pose, transform_anchors
 from .manifest import FAST_STAGES
+from .spec import AGENT_ANCHOR_DIM
 
 # the dreamer and FMP outputs with an agent axis (axis 1, per the contracts): expanded to every slot
 _CARRIED = tuple(t.name for stage in FAST_STAGES for t in CONTRACTS[stage].outputs if len(t.shape) > 1 and t.shape[1] == "A")
@@ -35,13 +36,24 @@ def gia_carry(anchors: np.ndarray, motion: np.ndarray, dt: float) -> np.ndarray:
 
 
 class TopKSlots:
-    """Selection, gathering and expansion of the fast path's K agent slots (module docstring)."""
+    """Selection, gathering and expansion of the fast path's K agent slots (module docstring).
+
+    Gathered inputs and expanded outputs live in buffers allocated once (per rollout step for
+    the expanded ones): what :meth:`gather` and :meth:`expand` return is valid until the next frame.
+    """
 
     def __init__(self, cfg: ModelConfig, k: int):
         if not 0 < k <= cfg.num_agents:
             raise ValueError(f"top-k must be in [1, {cfg.num_agents}], got {k}")
         self.cfg, self.k = cfg, k
         self.small = replace(cfg, num_agents=k)  # the config of the K-slot graphs and rollout cache
+        specs = {t.name: t for stage in FAST_STAGES for t in CONTRACTS[stage].outputs}
+        # every step's outputs for every slot; planner_agent_feature lives in the caller's token buffer
+        self._full = {name: np.zeros((cfg.future_steps, *specs[name].resolve(cfg)), specs[name].dtype)
+                      for name in _CARRIED if name != "planner_agent_feature"}
+        self._gathered: dict[str, np.ndarray] = {}
+        self.carried = np.zeros((cfg.num_agents, AGENT_ANCHOR_DIM))  # left-out slots, moved by GIA step by step
+        self.left_out = np.zeros(cfg.num_agents, bool)  # occupied slots not kept (empty ones stay padding)
 
     def select(self, mask: np.ndarray, score: np.ndarray) -> np.ndarray:
         """The K most confident occupied slots of ``mask``/``score [A]``, in slot order."""
@@ -52,27 +64,45 @@ class TopKSlots:
         """Token indices of the K-slot frame: the kept agents, then every map element and the ego."""
         return np.concatenate([top, np.arange(self.cfg.num_agents, self.cfg.num_instances)])
 
-    @staticmethod
-    def gather(arrays: dict[str, np.ndarray], top: np.ndarray) -> dict[str, np.ndarray]:
+    def gather(self, arrays: dict[str, np.ndarray], top: np.ndarray) -> dict[str, np.ndarray]:
         """Stage inputs ``[1, A, ...]`` named ``agent_*`` cut to the kept slots; the others as they are."""
-        return {k: (np.take(v, top, axis=1) if k.startswith("agent_") else v) for k, v in arrays.items()}
+        out = dict(arrays)
+        for name, v in arrays.items():
+            if name.startswith("agent_"):
+                buf = self._gathered.get(name)
+                if buf is None:
+                    buf = self._gathered[name] = np.empty((v.shape[0], self.k, *v.shape[2:]), v.dtype)
+                out[name] = np.take(v, top, axis=1, out=buf, mode="clip")
+        return out
 
-    def expand(self, step: dict[str, np.ndarray], top: np.ndarray, carried: np.ndarray, feature: np.ndarray,
-               score: np.ndarray) -> dict[str, np.ndarray]:
-        """One rollout step's outputs (dreamer and FMP, K slots; ``features [K + M + 1, D]``) for every
-        slot: the kept ones from ``step``, the others carried (``carried [A, 11]``: this step's GIA
-        anchors; ``feature [A, D]`` and ``score [A]``: the current frame's)."""
-        cfg = self.cfg
-        a, modes, steps = cfg.num_agents, cfg.motion_modes, cfg.motion_steps
-        here = carried[:, None, 0:2].astype(np.float32)  # np.repeat: much faster than copying a broadcast
-        full = {"next_agent_anchor": carried[None].astype(np.float32), "next_agent_feature": feature[None].copy(),
-                "next_agent_score": score[None].astype(np.float32),
-                "planner_agent_feature": feature[None].copy(),
-                "motion": np.repeat(here, modes * steps, axis=1).reshape(1, a, modes, steps, 2),
-                "motion_score": np.full((1, a, modes), 1.0 / modes, np.float32)}
+    def start(self, anchors: np.ndarray, mask: np.ndarray, top: np.ndarray) -> None:
+        """The frame's left-out occupied slots and their anchors (``[A, 11]``), before the rollout."""
+        self.carried[:] = anchors
+        self.left_out[:] = mask
+        self.left_out[top] = False
+
+    def carry(self, motion: np.ndarray) -> None:
+        """Move the left-out slots one step by GIA alone (``motion``: the step's ego motion)."""
+        if self.left_out.any():
+            self.carried[self.left_out] = gia_carry(self.carried[self.left_out], motion, self.cfg.dt)
+
+    def expand(self, j: int, step: dict[str, np.ndarray], top: np.ndarray, feature: np.ndarray, score: np.ndarray,
+               tokens: np.ndarray) -> dict[str, np.ndarray]:
+        """Rollout step ``j``'s outputs (dreamer and FMP, K slots; ``features [K + M + 1, D]``) for every
+        slot: the kept ones from ``step``, the others carried (:attr:`carried`; ``feature [A, D]`` and
+        ``score [A]``: the current frame's). ``tokens [N, D]``: where the step's tokens for every slot go."""
+        a, modes = self.cfg.num_agents, self.cfg.motion_modes
+        full = {name: buf[j] for name, buf in self._full.items()}
+        full["planner_agent_feature"] = tokens[None, :a]
+        full["next_agent_anchor"][0] = self.carried
+        full["next_agent_feature"][0] = full["planner_agent_feature"][0] = feature
+        full["next_agent_score"][0] = score
+        full["motion"][0] = self.carried[:, None, None, 0:2]  # no motion of their own: they hold their position
+        full["motion_score"][0] = 1.0 / modes
         out = dict(step)
         for name in _CARRIED:
             full[name][:, top] = step[name]
             out[name] = full[name]
-        out["features"] = np.concatenate([full["planner_agent_feature"][0], step["features"][self.k:]])
+        tokens[a:] = step["features"][self.k:]
+        out["features"] = tokens
         return out

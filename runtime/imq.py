@@ -126,7 +126,7 @@ class InstanceMemoryQueue:
             idx, found = self._slot_index(i, track_id, map_points, map_mask, rel)
             keep = found & self.mask[i, idx]
             feature = self.past_feature[0, j]
-            np.take(self.feature[i], idx, axis=0, out=feature)
+            np.take(self.feature[i], idx, axis=0, out=feature, mode="clip")  # valid indices; "raise" buffers out
             feature[~keep] = 0.0
             self.aligned.append((j, i, idx))
             self.past_mask[0, j] = keep
@@ -179,8 +179,8 @@ class RolloutCache:
         if tokens is None:
             self.feature[0, :m], self.mask[0, :m] = history.past_feature[0], history.past_mask[0]
         else:  # gathered straight into the ring, no temporary
-            np.take(history.past_feature[0], tokens, axis=1, out=self.feature[0, :m])
-            np.take(history.past_mask[0], tokens, axis=1, out=self.mask[0, :m])
+            np.take(history.past_feature[0], tokens, axis=1, out=self.feature[0, :m], mode="clip")
+            np.take(history.past_mask[0], tokens, axis=1, out=self.mask[0, :m], mode="clip")
         self.present[:] = False
         for j, i, idx in history.aligned:
             slots = idx[:history.cfg.num_agents]
@@ -193,7 +193,7 @@ class RolloutCache:
         """Store one predicted frame: features ``[N, D]``, anchors ``[A, 11]`` in its own ego frame."""
         m = self.capacity
         p = self.count % m
-        np.multiply(feature, mask[:, None].astype(np.float32), out=self.feature[0, p])
+        np.multiply(feature, mask[:, None], out=self.feature[0, p])
         self.feature[0, p + m] = self.feature[0, p]
         self.mask[0, p] = self.mask[0, p + m] = mask
         self.agent_anchor[p], self.pose[p], self.time[p], self.present[p] = agent_anchor, pose, time, True

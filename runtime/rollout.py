@@ -33,8 +33,9 @@ from .errors import FrameError
 from .feeds import ego_status, frame_feeds
 from .frames import Frame
 from .geometry import compose_pose, relative_pose, rotate, to_parent, transform_anchors
-from .fastpath import TopKSlots, gia_carry
+from .fastpath import TopKSlots
 from .imq import InstanceMemoryQueue, RolloutCache
+from .spec import AGENT_ANCHOR_DIM
 
 # A frame arriving later than this after the previous one starts a new scene (cache reset).
 MAX_FRAME_GAP = 1.0  # seconds (two keyframes)
@@ -80,7 +81,8 @@ def next_ego_status(action: np.ndarray, motion: np.ndarray, status: np.ndarray, 
 
 @dataclass
 class RolloutResult:
-    """Everything one frame produced (arrays without the batch axis)."""
+    """Everything one frame produced (arrays without the batch axis). Some arrays are the
+    pipeline's own buffers: valid until its next step (``copy.deepcopy`` to keep one)."""
 
     base: dict[str, np.ndarray]  # baseline head outputs
     future: list[dict[str, np.ndarray]]  # per rollout step: dreamer outputs merged with FMP outputs
@@ -107,6 +109,16 @@ class Pipeline:
         self.history = InstanceMemoryQueue(cfg)
         self.rollout = RolloutCache(self.fast.small if self.fast else cfg)
         self.last_time: float | None = None
+        # the frame's tensors, allocated once (what step returns is valid until the next step)
+        f, n, d = cfg.future_steps, cfg.num_instances, cfg.embed_dims
+        self._features, self._mask = np.zeros((n, d), np.float32), np.zeros(n, bool)  # the current frame's tokens
+        small = self.rollout.cfg.num_instances  # a rollout step's tokens (K agent slots on the fast path)
+        self._step_features, self._step_mask = np.zeros((small, d), np.float32), np.zeros(small, bool)
+        self._context = {t.name: np.zeros(t.resolve(cfg), t.dtype)  # the refiners' future_* inputs
+                         for stage in ("motion_refiner", "planning_refiner") for t in CONTRACTS[stage].inputs
+                         if t.name.startswith("future_")}
+        self._forecast_agents = np.zeros((f, cfg.num_agents, AGENT_ANCHOR_DIM))
+        self._forecast_map = np.zeros((f, cfg.num_map, cfg.map_points, 2))
 
     def reset(self) -> None:
         """Forget the history (a scene cut)."""
@@ -141,23 +153,23 @@ class Pipeline:
         map_points = frame.map.points.astype(np.float64)
         past = self.history.feeds(pose, now, frame.agents.track_id, map_points, frame.map.mask)
         base = self._run("baseline_head", {**current, **past}, timings)
-        token_mask = np.concatenate([frame.agents.mask, frame.map.mask, [True]])
-        features = np.concatenate([base["planner_agent_feature"][0], base["planner_map_feature"][0],
-                                   base["planner_ego_feature"]], axis=0)
+        token_mask, features = self._mask, _write_tokens(base, self._features)
+        a = cfg.num_agents
+        token_mask[:a], token_mask[a:a + m], token_mask[a + m] = frame.agents.mask, frame.map.mask, True
         # rollout: instances of the current step, in the current step's ego frame (fast path: K agent slots)
         state = {"agent_anchor": current["agent_anchor"], "agent_feature": base["planner_agent_feature"],
                  "agent_score": current["agent_score"], "agent_mask": current["agent_mask"],
                  "map_anchor": current["map_anchor"], "map_feature": base["planner_map_feature"],
                  "map_score": current["map_score"], "map_mask": current["map_mask"],
                  "ego_feature": base["planner_ego_feature"]}
-        fast = self.fast
+        fast, context = self.fast, self._context
         if fast is not None:
             top = fast.select(frame.agents.mask, frame.agents.score)
             tokens = fast.tokens(top)
             state = fast.gather(state, top)
-            step_features, rollout_mask = features[tokens], token_mask[tokens]
-            carried = frame.agents.anchors.astype(np.float64)  # left-out slots, moved by GIA step by step
-            left_out = np.setdiff1d(np.flatnonzero(frame.agents.mask), top)  # occupied ones (empty slots stay)
+            step_features = np.take(features, tokens, axis=0, out=self._step_features, mode="clip")
+            rollout_mask = np.take(token_mask, tokens, out=self._step_mask, mode="clip")
+            fast.start(frame.agents.anchors, frame.agents.mask, top)
         else:
             tokens, step_features, rollout_mask = None, features, token_mask
         agent_mask = state["agent_mask"]
@@ -169,13 +181,12 @@ class Pipeline:
         step_pose, step_time = pose, now
         future, poses = [], []
         rollout_start = time.perf_counter()
-        for _ in range(cfg.future_steps):
+        for j in range(cfg.future_steps):
             motion = ego_motion(action[0], cfg)
             past = self.rollout.feeds(step_pose, step_time, anchors=False)
             dream = self._run("dreamer_step", {**state, "action": action,
                                                "ego_motion": motion[None].astype(np.float32), **past}, timings)
-            self.rollout.push(step_features, state["agent_anchor"][0].astype(np.float64), rollout_mask, step_pose,
-                              step_time)
+            self.rollout.push(step_features, state["agent_anchor"][0], rollout_mask, step_pose, step_time)
             step_pose, step_time = compose_pose(step_pose, motion), step_time + cfg.dt
             status = next_ego_status(action[0], motion, status[0], cfg)[None]
             state = {"agent_anchor": dream["next_agent_anchor"], "agent_feature": dream["next_agent_feature"],
@@ -188,14 +199,13 @@ class Pipeline:
                                                **past}, timings)
             state.update(agent_feature=fmp["planner_agent_feature"], map_feature=fmp["planner_map_feature"],
                          ego_feature=fmp["planner_ego_feature"])
-            step_features = np.concatenate([fmp["planner_agent_feature"][0], fmp["planner_map_feature"][0],
-                                            fmp["planner_ego_feature"]], axis=0)
+            step_tokens = context["future_feature"][0, j]  # this step's tokens, every slot
+            step_features = _write_tokens(fmp, step_tokens if fast is None else self._step_features)
             action = fmp["action"]
             out = {**dream, **fmp, "features": step_features}
             if fast is not None:
-                if len(left_out):
-                    carried[left_out] = gia_carry(carried[left_out], motion, cfg.dt)
-                out = fast.expand(out, top, carried, base["planner_agent_feature"][0], frame.agents.score)
+                fast.carry(motion)
+                out = fast.expand(j, out, top, base["planner_agent_feature"][0], frame.agents.score, step_tokens)
             future.append(out)
             poses.append(relative_pose(pose, step_pose))
         rollout_wall = time.perf_counter() - rollout_start
@@ -203,12 +213,13 @@ class Pipeline:
 
         # refiners: the predicted frames as context, carried into the current ego frame
         future_pose = np.stack(poses)  # [f, 3]
-        fut_anchor = np.stack([transform_anchors(s["next_agent_anchor"][0], p) for s, p in zip(future, future_pose)])
-        fut_map = np.stack([to_parent(s["next_map_anchor"][0].reshape(m, -1, 2), p) for s, p in zip(future, future_pose)])
-        context = {"future_feature": np.stack([s["features"] for s in future])[None],
-                   "future_mask": np.broadcast_to(token_mask, (cfg.future_steps, token_mask.size))[None],
-                   "future_agent_anchor": fut_anchor[None].astype(np.float32),
-                   "future_pose": future_pose[None].astype(np.float32)}
+        fut_anchor, fut_map = self._forecast_agents, self._forecast_map
+        for j, (s, p) in enumerate(zip(future, future_pose)):
+            fut_anchor[j] = transform_anchors(s["next_agent_anchor"][0], p)
+            fut_map[j] = to_parent(s["next_map_anchor"][0].reshape(m, -1, 2), p)
+        context["future_mask"][0] = token_mask
+        context["future_agent_anchor"][0] = fut_anchor
+        context["future_pose"][0] = future_pose
         cur_state = {**current, "agent_feature": base["planner_agent_feature"],
                      "map_feature": base["planner_map_feature"], "ego_feature": base["planner_ego_feature"]}
         refined_motion = self._run("motion_refiner", {**cur_state, **context}, timings)
@@ -217,3 +228,11 @@ class Pipeline:
                              forecast_map_points=fut_map, refined_motion=refined_motion, refined_plan=refined_plan,
                              timings=timings, rollout_wall=rollout_wall, rollout_host=rollout_host,
                              reset=reset)
+
+
+def _write_tokens(outputs: dict[str, np.ndarray], into: np.ndarray) -> np.ndarray:
+    """A stage's planner features (agents, map, ego; batch of one) as the tokens ``[N, D]`` of ``into``."""
+    agent, map_ = outputs["planner_agent_feature"][0], outputs["planner_map_feature"][0]
+    a, m = len(agent), len(map_)
+    into[:a], into[a:a + m], into[a + m:] = agent, map_, outputs["planner_ego_feature"]
+    return into

@@ -27,7 +27,7 @@ import numpy as np
 from .checks import check_frame, check_rollout, check_selection
 from .config import ModelConfig
 from .errors import ConcurrentUseError, FrameError, RuntimeFault
-from .frames import AgentSet, Frame, MapSet, map_in_patch, stack_sets
+from .frames import AgentSet, Frame, MapSet, stack_sets
 from .geometry import to_parent
 from .manifest import Manifest, load_manifest
 from .predictions import EgoPlan, MotionForecast, Prediction, plan_from
@@ -45,7 +45,7 @@ class StepResult:
     scene_id: str
     timestamp: float
     forecast_agents: AgentSet  # stacked [f, A]: forecast boxes at t + 0.5 s .. t + f * 0.5 s
-    forecast_map: MapSet  # stacked [f, M]
+    forecast_map: MapSet  # stacked [f, M]: slot i is the forecast of the frame's map element i
     future_pose: np.ndarray  # [f, 3] predicted ego poses
     motion_base: MotionForecast  # baseline head
     motion_refined: MotionForecast  # motion refiner
@@ -166,12 +166,11 @@ class Runtime:
                                    track_id=np.broadcast_to(a.track_id, (f, len(a.cls))).copy(),
                                    score=np.stack([s["next_agent_score"][0] for s in r.future]),
                                    mask=np.broadcast_to(a.mask, (f, len(a.mask))).copy(), dropped=np.zeros(f, int))
-        m = frame.map
-        # as the ego will see it: each horizon's map cut to the map patch at the predicted ego pose
-        bounds = cfg.frame_config().map_range
-        forecast_map = stack_sets([map_in_patch(MapSet(r.forecast_map_points[j].astype(np.float32), m.cls,
-                                                       r.future[j]["next_map_score"][0], m.mask), pose, bounds)
-                                   for j, pose in enumerate(r.future_pose)])
+        m = frame.map  # slot i of each horizon: the forecast of the frame's element i
+        forecast_map = MapSet(points=r.forecast_map_points.astype(np.float32),
+                              cls=np.broadcast_to(m.cls, (f, len(m.cls))).copy(),
+                              score=np.stack([s["next_map_score"][0] for s in r.future]),
+                              mask=np.broadcast_to(m.mask, (f, len(m.mask))).copy(), dropped=np.zeros(f, int))
         return StepResult(frame.scene_id, frame.timestamp, forecast_agents, forecast_map, r.future_pose,
                           MotionForecast(r.base["motion"][0], r.base["motion_score"][0]),
                           MotionForecast(r.refined_motion["motion"][0], r.refined_motion["motion_score"][0]),

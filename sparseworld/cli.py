@@ -135,7 +135,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     frame_cfg = FrameConfig()
     weights = {"checkpoint": args.checkpoint, "artifacts": args.artifacts}
     try:
-        predictors = {n: make_predictor(n, frame_cfg, weights) for n in dict.fromkeys(args.predictor)}
+        predictors = {n: make_predictor(n, weights) for n in dict.fromkeys(args.predictor)}
     except PredictorUnavailable as exc:
         print(f"sparseworld eval: {exc}", file=sys.stderr)
         return 2

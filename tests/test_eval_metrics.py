@@ -6,7 +6,7 @@ import pytest
 
 from conftest import synthetic_scene
 from sparseworld.evaluation.detection import DetectionAccumulator
-from sparseworld.evaluation.harness import evaluate, make_predictor, retention
+from sparseworld.evaluation.harness import MethodMetrics, evaluate, make_predictor, retention
 from sparseworld.evaluation.mapping import MapAccumulator, chamfer_matrix
 from sparseworld.evaluation.motion import MotionAccumulator
 from sparseworld.evaluation.planning import Obstacles, PlanningAccumulator, collide_boxes, collide_raster
@@ -331,18 +331,42 @@ def test_with_a_moving_ego_copy_paste_keeps_ego_relative_places_and_projection_w
     np.testing.assert_array_equal(b.future_agents.anchors[h], f.agents.anchors)
     moved = a.future_agents.anchors[h][f.agents.mask, :2] - pose[:2]
     np.testing.assert_allclose(moved, f.agents.anchors[f.agents.mask, :2], atol=1e-4)  # same place seen from the ego
-    # the projected map is cut to the map patch of the ego in 2 s (12 m ahead, 2 m left)
-    m = unstack(b.future_map, h)
-    pts = m.points[m.mask]
-    assert m.count >= f.map.count - 1 and (pts[..., 0] <= pose[0] + 30 + 1e-3).all()
-    assert (pts[..., 0] >= pose[0] - 30 - 1e-3).all() and (pts[..., 1] >= pose[1] - 15 - 1e-3).all()
+    np.testing.assert_array_equal(unstack(b.future_map, h).points, f.map.points)  # the map stays where it is
+
+
+def test_the_evaluation_crops_every_predicted_map_to_the_true_patch():
+    """As detection counts only agents in range of the true ego, the map is scored inside the
+    patch at the true ego pose: a forecast element wholly outside it is no false positive,
+    one reaching out of it is scored on its part inside."""
+    truth = build_frame(scene_with({"xy": (0.0, 0.0)}), 0, FrameConfig(ground_truth=True))  # the ego stands still
+    h = 3
+    n = truth.map.points.shape[1]
+
+    def scored(slot: int, points: np.ndarray, cls: int) -> dict:
+        pred = projection(truth)
+        fm = pred.future_map
+        fm.points[h, slot], fm.cls[h, slot], fm.score[h, slot], fm.mask[h, slot] = points, cls, 1.0, True
+        metrics = MethodMetrics(FrameConfig().map_range)
+        metrics.add(pred, truth, 0.0)
+        return metrics.result()["forecast"]["map"][h + 1]
+
+    assert scored(0, truth.map.points[0], int(truth.map.cls[0]))["mAP"] == pytest.approx(1.0)  # projection itself
+    far = np.stack([np.linspace(200.0, 210.0, n), np.zeros(n)], -1).astype(np.float32)
+    free = int(np.flatnonzero(~truth.map.mask)[0])
+    res = scored(free, far, 0)
+    assert sum(res["num_pred"].values()) == truth.map.count and res["mAP"] == pytest.approx(1.0)
+    s = int(np.flatnonzero((np.abs(truth.map.points[:, -1, 0] - 30.0) < 1e-3) & truth.map.mask)[0])  # cut at x = 30
+    line = truth.map.points[s]
+    longer = np.concatenate([line, line[-1] + (line[-1] - line[0]) * np.linspace(0.05, 1.0, n)[:, None]])
+    res = scored(s, longer[::2][:n].astype(np.float32), int(truth.map.cls[s]))  # twice as long, half of it outside
+    assert res["mAP"] == pytest.approx(1.0, abs=1e-6)
 
 
 def test_constant_velocity_is_exact_on_constant_velocity_scenes(tmp_path):
     write_scene(synthetic_scene(MOVERS, {"xy": (0.0, 0.0), "v": (6.0, 0.0)}, T=41, map_features=LINES,
                                 scene_id="straight"), tmp_path / "straight.pkl")
     names = ("copy-paste", "projection", "const-vel")
-    res = evaluate([tmp_path], {n: make_predictor(n, FrameConfig(), {}) for n in names}, progress=False)["methods"]
+    res = evaluate([tmp_path], {n: make_predictor(n, {}) for n in names}, progress=False)["methods"]
     at_2s = {n: res[n]["forecast"]["agents"][-1] for n in names}
     assert at_2s["const-vel"]["mAP"] == pytest.approx(1.0) and at_2s["const-vel"]["mATE"] < 1e-4
     assert at_2s["projection"]["mAP"] < 0.9 and at_2s["copy-paste"]["mAP"] < at_2s["projection"]["mAP"]

@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 
 from conftest import NUSCENES_0061  # noqa: E402
 from sparseworld.models.cost import stage_flops, stage_parameters  # noqa: E402
-from sparseworld.models.gia import align_agents, align_map  # noqa: E402
+from sparseworld.models.gia import align_agents, align_map, continue_map, resample  # noqa: E402
 from sparseworld.models.inputs import example_inputs, torch_dtype  # noqa: E402
 from sparseworld.models.stages import STAGE_CLASSES, build_stages  # noqa: E402
 from sparseworld.runtime import load_scene  # noqa: E402
@@ -54,6 +54,47 @@ def test_gia_against_the_closed_form():
     advanced[:, 0:2] += advanced[:, 8:10] * dt
     host = transform_anchors(advanced, invert_pose(np.array([dx, dy, dyaw])))
     np.testing.assert_allclose(out.numpy(), host[0], atol=1e-5)
+
+
+PATCH = (-30.0, 30.0, -15.0, 15.0)
+
+
+def _line(x0: float, x1: float, y0: float, y1: float, q: int = 20) -> torch.Tensor:
+    return torch.stack([torch.linspace(x0, x1, q), torch.linspace(y0, y1, q)], -1)
+
+
+def _continued(lines: list[torch.Tensor], motion: list[float]) -> torch.Tensor:
+    cur = torch.stack(lines)[None]  # [1, M, Q, 2]
+    em = torch.tensor([motion])
+    aligned = align_map(cur.reshape(1, len(lines), -1), em).reshape(cur.shape)
+    return continue_map(cur, aligned, em, PATCH)[0]
+
+
+def test_map_gia_continues_edge_cut_polylines_into_the_next_patch():
+    """Closed forms, ego 5 m forward: a lane line cut at the front edge (x = 30) goes on straight
+    to the next patch's front edge (x' = 30), evenly resampled; its back end (now behind the
+    patch) does not move; an element ending inside the patch, one ending on the side edge
+    running along it, and any element while the ego stands still are left as they are."""
+    lane, inner = _line(-30.0, 30.0, 2.0, 2.0), _line(-10.0, 10.0, -5.0, -5.0)
+    slanted = _line(0.0, 30.0, 0.0, 6.0)  # reaches the front edge at 11.3 deg
+    out = _continued([lane, inner, slanted], [5.0, 0.0, 0.0])
+    torch.testing.assert_close(out[0], _line(-35.0, 30.0, 2.0, 2.0), atol=1e-4, rtol=0)
+    torch.testing.assert_close(out[1], inner - torch.tensor([5.0, 0.0]), atol=0, rtol=0)  # untouched
+    # slanted: its end moves from x' = 25 to x' = 30 along its own direction (1 m of y per 5 m of x)
+    torch.testing.assert_close(out[2, -1], torch.tensor([30.0, 7.0]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(out[2, 0], torch.tensor([-5.0, 0.0]), atol=1e-4, rtol=0)
+    gaps = (out[2, 1:] - out[2, :-1]).norm(dim=-1)
+    torch.testing.assert_close(gaps, gaps.mean().expand_as(gaps), atol=1e-4, rtol=0)
+    # the ego turning in place: no displacement, no reach, nothing changed
+    still = _continued([lane, slanted], [0.0, 0.0, 0.3])
+    aligned = align_map(torch.stack([lane, slanted])[None].reshape(1, 2, -1), torch.tensor([[0.0, 0.0, 0.3]]))
+    torch.testing.assert_close(still, aligned.reshape(2, 20, 2), atol=0, rtol=0)
+    bent = torch.cat([_line(0.0, 10.0, 0.0, 0.0, 11), _line(10.0, 10.0, 1.0, 9.0, 9)])  # an L: resampling cuts it
+    torch.testing.assert_close(resample(bent, 20)[[0, -1]], bent[[0, -1]])
+    # reach: at most twice the displacement (an end nearly parallel to the edge it crosses: 5 m to it)
+    grazing = _line(0.0, 20.0, 13.0, 15.0)  # cut at the side edge y = 15, heading 5.7 deg off the x axis
+    g = _continued([grazing], [0.0, 0.5, 0.0])[0]
+    assert (g[-1] - (grazing[-1] - torch.tensor([0.0, 0.5]))).norm() == pytest.approx(1.0, abs=1e-3)
 
 
 @pytest.mark.parametrize("stage", list(CONTRACTS))

@@ -360,24 +360,86 @@ def test_rollout_cache_starts_from_the_re_associated_history():
     assert feeds["past_feature"][0, -1, :2, 0].tolist() == [22, 11]
 
 
-def test_forecast_map_is_cut_to_the_patch_at_the_predicted_ego_pose(tiny_artifacts):
-    """Every forecast map point lies in the map patch the ego will have at the predicted pose of
-    its horizon; elements reaching out of it are cut (so at least one changes on a moving ego)."""
+def _distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Distances ``[n]`` of points ``[n, 2]`` to the polyline ``[q, 2]``."""
+    a, ab = line[:-1], line[1:] - line[:-1]
+    t = np.clip(((points[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(points[:, None] - (a + t[..., None] * ab), axis=-1).min(-1)
+
+
+def test_forecast_map_is_slot_aligned_and_an_untrained_dreamer_keeps_it_in_place(tiny_artifacts):
+    """Slot i of each horizon is the forecast of the frame's element i; with the dreamer's map
+    refinement at its initial zero the forecast is map GIA, which keeps the static map in place
+    (current frame): an element is kept as it is, or, where the patch edge cut it, goes on
+    further along its end (``models.gia.continue_map``)."""
     from sparseworld.runtime.runtime import Runtime
 
     rt = Runtime.from_artifacts(tiny_artifacts[0], threads=1)
     scene = load_scene(NUSCENES_0061)
     fcfg = CFG.frame_config(ground_truth=False)
-    x_min, x_max, y_min, y_max = fcfg.map_range
-    changed = 0
+    x_max, y_max = fcfg.map_range[1], fcfg.map_range[3]  # the patch is symmetric
+    longer = 0
     for step in keyframe_steps(scene, fcfg)[:3]:
         frame = build_frame(scene, int(step), fcfg)
-        r = rt.step(frame)
-        for j, pose in enumerate(r.future_pose):
-            fm = r.forecast_map
-            local = to_local(fm.points[j][fm.mask[j]], pose)
-            assert ((local[..., 0] >= x_min - 1e-3) & (local[..., 0] <= x_max + 1e-3)
-                    & (local[..., 1] >= y_min - 1e-3) & (local[..., 1] <= y_max + 1e-3)).all()
-            changed += int(fm.mask[j].sum() != frame.map.mask.sum()
-                           or np.abs(fm.points[j][fm.mask[j]] - frame.map.points[frame.map.mask]).max() > 0.05)
-    assert changed > 0
+        fm = rt.step(frame).forecast_map
+        m = frame.map
+        assert (fm.mask == m.mask).all() and (fm.cls == m.cls).all()
+        for j in range(fm.mask.shape[0]):
+            for s in np.flatnonzero(m.mask):
+                if _distance_to_polyline(fm.points[j, s, [0, -1]], m.points[s]).max() > 0.01:  # goes beyond it
+                    longer += 1
+                    edge = np.abs(np.abs(m.points[s, [0, -1]]) - [x_max, y_max]).min() < 0.5  # the cut end
+                    assert edge
+                else:
+                    np.testing.assert_allclose(fm.points[j, s], m.points[s], atol=1e-3)
+    assert longer > 0  # the ego drives: some element cut ahead goes on
+
+
+class _AllocatedOnce:
+    """A stage runner whose outputs (zeros: plans stand still) are allocated once, so that what
+    tracemalloc sees during a step is the frame loop's own host work."""
+
+    def __init__(self, cfg, fast_k):
+        from dataclasses import replace
+
+        from sparseworld.runtime.contracts import CONTRACTS
+        from sparseworld.runtime.manifest import FAST_STAGES
+
+        self.out = {stage: {t.name: np.zeros(t.resolve(replace(cfg, num_agents=fast_k) if fast_k and stage in
+                                                      FAST_STAGES else cfg), t.dtype) for t in c.outputs}
+                    for stage, c in CONTRACTS.items()}
+
+    def run(self, stage, feeds):
+        return self.out[stage]
+
+
+@pytest.mark.parametrize("fast_k", [None, 300])
+def test_the_frame_loop_keeps_its_tensors_in_buffers(fast_k):
+    """At the paper's capacities (900 agent + 100 map slots, 4 cached frames, 4 steps: ~20 MB of stage
+    tensors per frame) a warm frame's host work allocates under 1 MB at its peak (float64 geometry
+    temporaries of the cache re-association and GIA) and keeps none of it: stage inputs, the
+    rollout's tokens, the refiners' context and the fast path's expanded outputs live in buffers
+    allocated once. (Before the buffers: 10 MB / 20 MB peaks, 4.6 / 14 MB kept per frame.)"""
+    import tracemalloc
+
+    from sparseworld.runtime.frames import resize_frame
+    from sparseworld.runtime.rollout import Pipeline
+
+    cfg = get_config("paper")
+    scene = load_scene(NUSCENES_0061)
+    fcfg = cfg.frame_config(ground_truth=False)
+    frames = [resize_frame(build_frame(scene, int(s), fcfg), cfg.num_agents, cfg.num_map)
+              for s in keyframe_steps(scene, fcfg)[:7]]
+    pipe = Pipeline(cfg, _AllocatedOnce(cfg, fast_k), fast_k=fast_k)
+    for f in frames[:6]:  # warm: the history holds m frames
+        pipe.step(f)
+    tracemalloc.start()
+    try:
+        start = tracemalloc.get_traced_memory()[0]
+        result = pipe.step(frames[6])
+        now, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert result.future[-1]["features"].shape == (cfg.num_instances, cfg.embed_dims)
+    assert peak - start < 1_000_000
+    assert now - start < 100_000

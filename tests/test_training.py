@@ -66,12 +66,22 @@ def test_forecast_losses_mask_and_direction():
     target = pts.flip(-2).clone()  # the same polylines in the other point order
     target[0, 2] += 10.0  # slot 2 is wrong but not matched
     found = torch.tensor([[True, True, False]])
-    reg, cls = L.map_forecast_loss(pts, torch.tensor([[1.0, 1.0, 0.0]]), target, found, torch.ones(1, 3, dtype=torch.bool))
+    patch, at_ego = (-30.0, 30.0, -15.0, 15.0), torch.zeros(1, 3)
+    reg, cls = L.map_forecast_loss(pts, torch.tensor([[1.0, 1.0, 0.0]]), target, found, torch.ones(1, 3, dtype=torch.bool),
+                                   patch, at_ego)
     assert reg.item() == pytest.approx(0.0, abs=1e-5)
     assert cls.item() == pytest.approx(0.0, abs=1e-5)
     shifted = pts + torch.tensor([0.3, 0.4])  # every point 0.5 m off: Chamfer 0.5 m
-    reg, _ = L.map_forecast_loss(shifted, torch.ones(1, 3), pts, found, torch.ones(1, 3, dtype=torch.bool))
+    reg, _ = L.map_forecast_loss(shifted, torch.ones(1, 3), pts, found, torch.ones(1, 3, dtype=torch.bool), patch, at_ego)
     assert reg.item() <= 0.5 + 1e-5
+    # the part of a prediction outside the true ego's patch is cropped at evaluation: no cost
+    line = torch.stack([torch.linspace(0.0, 20.0, 5), torch.zeros(5)], -1)[None, None]  # [1, 1, 5, 2]
+    longer = torch.stack([torch.linspace(0.0, 40.0, 9), torch.zeros(9)], -1)[None, None, [0, 2, 4, 6, 8]]
+    one = torch.ones(1, 1, dtype=torch.bool)
+    reg, _ = L.map_forecast_loss(longer, torch.ones(1, 1), line, one, one, (-30.0, 20.0, -15.0, 15.0), at_ego)
+    assert reg.item() == pytest.approx(0.5 * np.mean([0.0, 5.0, 0.0, 5.0, 0.0]), abs=1e-4)  # target -> prediction only
+    reg, _ = L.map_forecast_loss(longer, torch.ones(1, 1), line, one, one, patch, at_ego)
+    assert reg.item() > 2.0  # the same prediction, all of it in the patch: the overshoot costs
     anchor = torch.zeros(1, 2, 11)
     tgt = anchor.clone()
     tgt[0, 0, 0] = 2.0  # 2 m off in x

@@ -41,7 +41,7 @@ from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.scenes import load_scene, scene_files
 from sparseworld.runtime.spec import FORECAST_STEPS
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 MAP_MATCH_DISTANCE = 1.0  # m: a point this close to the other polyline overlaps it
 MAP_MATCH_OVERLAP = 0.5  # fraction of the points of one polyline that must overlap the other
 
@@ -126,6 +126,7 @@ def frame_record(frame: Frame, cfg: ModelConfig) -> dict[str, np.ndarray]:
         center_offset=np.float32(frame.ego.center_offset),
         agent_future=gt.agent_future.astype(np.float32), agent_future_mask=gt.agent_future_mask.astype(bool),
         ego_future=gt.ego_future[:, :2].astype(np.float32), ego_future_mask=gt.ego_future_mask.astype(bool),
+        ego_future_pose=gt.ego_future[:FORECAST_STEPS].astype(np.float32),
         future_valid=gt.future_valid.astype(bool))
     a, m, q = cfg.num_agents, cfg.num_map, cfg.map_points
     agent_target = np.zeros((FORECAST_STEPS, a, frame.agents.anchors.shape[1]), np.float32)

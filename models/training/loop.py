@@ -387,6 +387,7 @@ def rollout(stages, cfg: ModelConfig, batch: dict, base: dict, streams: Streams,
 def world_losses(steps: list[dict], batch: dict, cfg: ModelConfig, w: L.LossWeights, logs: dict) -> torch.Tensor:
     """Forecast losses of every rollout step, and the FMP's plan and motion from its predicted frame."""
     b, m, q, p = batch["agent_mask"].shape[0], cfg.num_map, cfg.map_points, cfg.plan_steps
+    bounds = cfg.frame_config().map_range
     sums = {k: 0.0 for k in ("agent_reg", "agent_cls", "map_reg", "map_cls", "fmp_plan_reg", "fmp_plan_cls",
                              "fmp_motion_reg")}
     for j, s in enumerate(steps):  # rollout step j + 1, ground-truth horizon index j
@@ -397,7 +398,7 @@ def world_losses(steps: list[dict], batch: dict, cfg: ModelConfig, w: L.LossWeig
         sums["agent_reg"], sums["agent_cls"] = sums["agent_reg"] + reg, sums["agent_cls"] + cls
         pts = L.carry_points(s["next_map_anchor"].reshape(b, m, q, 2), s["pose"])
         reg, cls = L.map_forecast_loss(pts, s["next_map_score"], batch["map_target"][:, j], batch["map_found"][:, j],
-                                       batch["map_mask"] & valid_h[:, None])
+                                       batch["map_mask"] & valid_h[:, None], bounds, batch["ego_future_pose"][:, j])
         sums["map_reg"], sums["map_cls"] = sums["map_reg"] + reg, sums["map_cls"] + cls
         # the FMP at time (j + 1) dt: its plan step k is the recorded ego position of index j + 1 + k
         shift = j + 1

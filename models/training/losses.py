@@ -112,18 +112,33 @@ def agent_forecast_loss(anchor, score, target, found, valid):
     return reg, cls
 
 
-def chamfer(points: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def chamfer(points: torch.Tensor, target: torch.Tensor, scored: torch.Tensor | None = None) -> torch.Tensor:
     """Chamfer distance ``[...]`` of point sets ``[..., Q, 2]``: the mean of both directed mean
-    nearest-point distances (the distance the map AP thresholds)."""
+    nearest-point distances (the distance the map AP thresholds). ``scored [..., Q]``: the
+    predicted points inside the region the target was cut to (the evaluation crops the
+    prediction there too); the others do not count towards the prediction's direction
+    (all count where none is inside)."""
     d = torch.sqrt(((points[..., :, None, :] - target[..., None, :, :]) ** 2).sum(-1) + 1e-12)  # [..., Q, Q]
-    return 0.5 * (d.min(-1).values.mean(-1) + d.min(-2).values.mean(-1))
+    to_target = d.min(-1).values  # [..., Q]
+    if scored is None:
+        forward = to_target.mean(-1)
+    else:
+        w = scored.to(d.dtype)
+        n = w.sum(-1)
+        forward = torch.where(n > 0, (to_target * w).sum(-1) / n.clamp_min(1), to_target.mean(-1))
+    return 0.5 * (forward + d.min(-2).values.mean(-1))
 
 
-def map_forecast_loss(points, score, target, found, valid):
+def map_forecast_loss(points, score, target, found, valid, bounds, pose):
     """Forecast polylines ``[B, M, Q, 2]`` (current ego frame) and confidences ``[B, M]`` of one horizon:
-    Chamfer distance to the matched polyline, focal loss on the confidence."""
+    Chamfer distance to the matched polyline (the prediction's points outside the map patch
+    ``bounds`` at the true ego pose ``pose [B, 3]`` left out, as the evaluation crops them),
+    focal loss on the confidence."""
     pos = found & valid
-    reg = _mean(chamfer(points, target)[pos].sum(), pos.sum())
+    local = local_points(points, pose)
+    x_min, x_max, y_min, y_max = bounds
+    scored = (local[..., 0] >= x_min) & (local[..., 0] <= x_max) & (local[..., 1] >= y_min) & (local[..., 1] <= y_max)
+    reg = _mean(chamfer(points, target, scored)[pos].sum(), pos.sum())
     cls = focal_loss(score, pos, valid)
     return reg, cls
 

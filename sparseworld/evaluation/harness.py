@@ -3,6 +3,12 @@
 The ground truth is always the oracle frame's (``NoiseConfig()``, exact boxes and maps);
 the predictors see the frame built with ``EvalConfig.noise`` (the perception stand-in), so
 ``--noise camera`` degrades their inputs and never the truth they are scored against.
+
+Every method is scored at horizon h where the ego truly is then: detection counts the
+agents (predicted and true) within range of the true ego position, and the map patch at
+the true ego pose crops the predicted map as the frame builder cut the true one
+(``runtime.frames.map_in_patch``), so no method is charged for map it forecast outside
+the patch the truth was cut to.
 """
 from __future__ import annotations
 
@@ -10,7 +16,6 @@ import importlib
 import importlib.util
 import sys
 from dataclasses import asdict, dataclass, field, replace
-from functools import partial
 from pathlib import Path
 from time import perf_counter
 from typing import Sequence
@@ -19,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sparseworld.runtime.errors import SparseWorldError
-from sparseworld.runtime.frames import Frame, FrameConfig, build_frame, keyframe_steps
+from sparseworld.runtime.frames import Frame, FrameConfig, build_frame, keyframe_steps, map_in_patch
 from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.predictions import FORECAST_HORIZONS, Prediction, at_horizon, check_prediction
 from sparseworld.runtime.scenes import load_scene, scene_files
@@ -50,12 +55,12 @@ class EvalConfig:
     noise: NoiseConfig = field(default_factory=NoiseConfig)  # applied to the predictors' inputs only
 
 
-def make_predictor(name: str, frame_cfg: FrameConfig, weights: dict[str, Path | None]) -> Predictor:
+def make_predictor(name: str, weights: dict[str, Path | None]) -> Predictor:
     """A predictor by name (PREDICTOR_NAMES). Model-backed ones take their path from
     ``weights[option]`` (``checkpoint`` / ``artifacts``) and raise PredictorUnavailable
     saying what they need when it or their package is missing."""
     if name in REFERENCES:
-        return partial(REFERENCES[name], cfg=frame_cfg)
+        return REFERENCES[name]
     option, module, needs = MODEL_PREDICTORS[name]
     path = weights.get(option)
     if path is None:
@@ -72,9 +77,12 @@ def make_predictor(name: str, frame_cfg: FrameConfig, weights: dict[str, Path | 
 
 
 class MethodMetrics:
-    """Every accumulator of one predictor, fed one (prediction, truth frame) pair at a time."""
+    """Every accumulator of one predictor, fed one (prediction, truth frame) pair at a time.
 
-    def __init__(self) -> None:
+    ``map_range``: the frame builder's map patch (``FrameConfig.map_range``)."""
+
+    def __init__(self, map_range: tuple[float, float, float, float]) -> None:
+        self.map_range = map_range
         self.agents = [DetectionAccumulator() for _ in FORECAST_HORIZONS]
         self.map = [MapAccumulator() for _ in FORECAST_HORIZONS]
         self.horizon_frames = np.zeros(len(FORECAST_HORIZONS), dtype=np.int64)
@@ -92,7 +100,10 @@ class MethodMetrics:
             ego_xy = gt.ego_future[h - 1, :2] if h else np.zeros(2)
             self.agents[h].add(at_horizon(pred.agents, pred.future_agents, h),
                                at_horizon(gt.agents, gt.future_agents, h), ego_xy)
-            self.map[h].add(at_horizon(pred.map, pred.future_map, h), at_horizon(truth.map, gt.future_map, h))
+            pred_map = at_horizon(pred.map, pred.future_map, h)
+            if h:
+                pred_map = map_in_patch(pred_map, gt.ego_future[h - 1], self.map_range)
+            self.map[h].add(pred_map, at_horizon(truth.map, gt.future_map, h))
             self.horizon_frames[h] += 1
         if pred.motion is not None:
             self.motion = self.motion or MotionAccumulator()
@@ -137,7 +148,7 @@ def evaluate(folders: Sequence[Path], predictors: dict[str, Predictor], cfg: Eva
     files = [f for d in folders for f in scene_files(d)]
     scenes = [load_scene(f) for f in files]
     steps = [keyframe_steps(s, frame_cfg) for s in scenes]
-    metrics = {name: MethodMetrics() for name in predictors}
+    metrics = {name: MethodMetrics(frame_cfg.map_range) for name in predictors}
     start = perf_counter()
     with tqdm(total=sum(map(len, steps)), desc="eval", unit="frame", disable=not progress, file=sys.stderr) as bar:
         for scene, scene_steps in zip(scenes, steps):

@@ -1,15 +1,15 @@
 """Reference predictors that need no model: copy & paste, projection, constant velocity.
 
-Each takes a :class:`Frame` (and the frame builder's settings, for the map patch) and
-returns a :class:`Prediction` (current ego frame, see ``runtime/predictions.py``); ``t`` is
+Each takes a :class:`Frame` and returns a :class:`Prediction` (current ego frame, see ``runtime/predictions.py``); ``t`` is
 the frame's time, ``T_h`` the TRUE ego pose at ``t + h`` (``frame.gt.ego_future``), which
 the references use by definition.
 
 - ``copy-paste``: the 0 s instances reused at every future time as the ego sees them, i.e.
   at the same place relative to the ego: carried along by ``T_h``. No motion, no plan.
 - ``projection``: the 0 s instances held still in the world while the ego moves (the paper's
-  projection): the same current-frame coordinates, map elements cut to the ego's map
-  patch at ``t + h``. Equal to copy & paste when the ego stands still. No motion, no plan.
+  projection): the same current-frame coordinates (the evaluation crops every method's
+  map to the true ego's patch at ``t + h``). Equal to copy & paste when the ego stands
+  still. No motion, no plan.
 - ``const-vel``: projection plus each agent's own velocity (GIA before learning), the
   constant-velocity motion of every agent (one mode) and a constant-velocity ego plan
   (the ``selected`` candidate).
@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from sparseworld.runtime.errors import FrameError
-from sparseworld.runtime.frames import AgentSet, Frame, FrameConfig, MapSet, map_in_patch, stack_sets
+from sparseworld.runtime.frames import AgentSet, Frame, MapSet, stack_sets
 from sparseworld.runtime.geometry import to_parent, transform_anchors
 from sparseworld.runtime.predictions import MotionForecast, Prediction, decode_boxes, plan_from
 from sparseworld.runtime.spec import AGENT_ANCHOR_FIELDS, FORECAST_STEPS, KEYFRAME_DT, MOTION_STEPS, PLAN_STEPS
@@ -31,7 +31,7 @@ Predictor = Callable[[Frame], Prediction]
 _XY = [AGENT_ANCHOR_FIELDS.index("x"), AGENT_ANCHOR_FIELDS.index("y")]
 
 
-def copy_paste(frame: Frame, cfg: FrameConfig = FrameConfig()) -> Prediction:
+def copy_paste(frame: Frame) -> Prediction:
     poses = _future_poses(frame)
     agents = [_moved_agents(frame.agents, lambda anchors, h: transform_anchors(anchors, poses[h]), h)
               for h in range(FORECAST_STEPS)]
@@ -39,12 +39,12 @@ def copy_paste(frame: Frame, cfg: FrameConfig = FrameConfig()) -> Prediction:
     return Prediction(frame.agents, stack_sets(agents), frame.map, stack_sets(maps))
 
 
-def projection(frame: Frame, cfg: FrameConfig = FrameConfig()) -> Prediction:
+def projection(frame: Frame) -> Prediction:
     return Prediction(frame.agents, stack_sets([frame.agents] * FORECAST_STEPS), frame.map,
-                      _projected_map(frame, cfg))
+                      stack_sets([frame.map] * FORECAST_STEPS))
 
 
-def constant_velocity(frame: Frame, cfg: FrameConfig = FrameConfig()) -> Prediction:
+def constant_velocity(frame: Frame) -> Prediction:
     def advance(anchors: np.ndarray, h: int) -> np.ndarray:
         out = anchors.astype(np.float64)
         out[:, _XY] += decode_boxes(anchors).velocity * KEYFRAME_DT * (h + 1)
@@ -58,10 +58,11 @@ def constant_velocity(frame: Frame, cfg: FrameConfig = FrameConfig()) -> Predict
     motion = MotionForecast(trajs.astype(np.float32), frame.agents.mask[:, None].astype(np.float32))
     t_plan = KEYFRAME_DT * np.arange(1, PLAN_STEPS + 1)
     plan = plan_from(selected=frame.ego.velocity[None] * t_plan[:, None])
-    return Prediction(frame.agents, stack_sets(agents), frame.map, _projected_map(frame, cfg), motion, plan)
+    return Prediction(frame.agents, stack_sets(agents), frame.map, stack_sets([frame.map] * FORECAST_STEPS), motion,
+                      plan)
 
 
-REFERENCES: dict[str, Callable[[Frame, FrameConfig], Prediction]] = {
+REFERENCES: dict[str, Predictor] = {
     "copy-paste": copy_paste, "projection": projection, "const-vel": constant_velocity}
 
 
@@ -86,9 +87,4 @@ def _moved_map(m: MapSet, pose: np.ndarray) -> MapSet:
     points = m.points.copy()
     points[m.mask] = to_parent(m.points[m.mask], pose)
     return MapSet(points, m.cls, m.score, m.mask, m.dropped)
-
-
-def _projected_map(frame: Frame, cfg: FrameConfig) -> MapSet:
-    poses = _future_poses(frame)
-    return stack_sets([map_in_patch(frame.map, poses[h], cfg.map_range) for h in range(FORECAST_STEPS)])
 
