@@ -28,6 +28,7 @@ from sparseworld.runtime.contracts import CONTRACTS
 from sparseworld.runtime.frames import Frame, build_frame, keyframe_steps
 from sparseworld.runtime.manifest import FAST_STAGES
 from sparseworld.runtime.noise import NoiseConfig
+from sparseworld.runtime.polylines import point_to_polyline
 from sparseworld.runtime.rollout import Pipeline, RolloutResult, StageRunner
 from sparseworld.runtime.scenes import load_scene, scene_files
 
@@ -61,6 +62,18 @@ def forecast_map(results: list[RolloutResult], frames: list[Frame]) -> float:
     scores = [x.result()["mAP"] for x in acc]
     scores = [v for v in scores if v is not None]
     return float(np.mean(scores)) if scores else 0.0
+
+
+def _map_drift(ref: np.ndarray, got: np.ndarray) -> np.ndarray:
+    """How far two forecasts ``[f, S, Q, 2]`` of the same elements part: per element, the larger
+    distance of either one's points from the other polyline, the direction where it is
+    smaller (``[f, S]``). Map GIA continues an element cut by the patch edge by as much as the
+    predicted ego motion says, which differs wherever the plans differ (gated as decisions);
+    where the shorter forecast lies on the longer one that difference costs no drift."""
+    f, s, q, _ = ref.shape
+    a, b = ref.reshape(f * s, q, 2), got.reshape(f * s, q, 2)
+    d = np.minimum(point_to_polyline(a, b).max(-1), point_to_polyline(b, a).max(-1))
+    return d.reshape(f, s)
 
 
 class RecordingRunner:
@@ -229,7 +242,7 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
     for frame, ref, got in zip(frames, ref_results, got_results):
         am, mm = frame.agents.mask, frame.map.mask
         da = np.linalg.norm(ref.forecast_agent_anchor[:, am, :2] - got.forecast_agent_anchor[:, am, :2], axis=-1)
-        dm = np.linalg.norm(ref.forecast_map_points[:, mm] - got.forecast_map_points[:, mm], axis=-1)
+        dm = _map_drift(ref.forecast_map_points[:, mm], got.forecast_map_points[:, mm])
         drift_a = np.maximum(drift_a, da.reshape(cfg.future_steps, -1).max(axis=1, initial=0.0))
         drift_m = np.maximum(drift_m, dm.reshape(cfg.future_steps, -1).max(axis=1, initial=0.0))
         for key, r, g in (("base motion mode", ref.base, got.base),

@@ -48,17 +48,19 @@ def continue_map(current: torch.Tensor, aligned: torch.Tensor, ego_motion: torch
     """Map GIA's second half: polylines cut by the patch edge continue straight into the view.
 
     ``current [B, M, Q, 2]``: polylines in the current frame, ``aligned``: the same in the
-    next frame. An end within ``edge_tol`` of the current patch edge (``bounds`` = x_min,
-    x_max, y_min, y_max, as the frame builder cuts the map) that is still inside the next
-    patch is extended along its end segment to the next patch's edge, by at most ``reach``
-    times the ego's displacement, and resampled to Q points evenly spaced by arc length
-    (corners of a bent element are cut by the spacing); the others are left as they are
-    (an ego standing still extends nothing). The map analogue of constant
-    velocity: a lane line the patch cut ahead is expected to go on.
+    next frame. An end on the current patch edge (``bounds`` = x_min, x_max, y_min, y_max, as
+    the frame builder cuts the map) that is still inside the next patch is extended along its
+    end segment to the next patch's edge, by at most ``reach`` times the ego's displacement
+    (an ego standing still extends nothing); an end up to ``edge_tol`` inside the edge by a
+    share falling linearly to zero, so the result is continuous in its inputs. The points
+    then slide along the longer polyline in proportion to their arc length, so an element
+    that does not grow is left exactly as it is. The map analogue of constant velocity: a
+    lane line the patch cut ahead is expected to go on.
     """
     lo, hi = current.new_tensor(bounds[0::2]), current.new_tensor(bounds[1::2])  # (x_min, y_min), (x_max, y_max)
     ends_now = torch.stack([current[..., 0, :], current[..., -1, :]], -2)  # [B, M, 2, 2] first, last
-    on_edge = (((ends_now - lo).abs() < edge_tol) | ((hi - ends_now).abs() < edge_tol)).any(-1)  # [B, M, 2]
+    to_edge_now = torch.minimum((ends_now - lo).abs(), (hi - ends_now).abs()).min(-1).values  # [B, M, 2]
+    share = (1.0 - to_edge_now / edge_tol).clamp(0.0, 1.0)
     ends = torch.stack([aligned[..., 0, :], aligned[..., -1, :]], -2)
     out = torch.stack([aligned[..., 0, :] - aligned[..., 1, :], aligned[..., -1, :] - aligned[..., -2, :]], -2)
     out = out / torch.sqrt((out * out).sum(-1, keepdim=True).clamp_min(1e-12))  # unit outward directions
@@ -67,19 +69,31 @@ def continue_map(current: torch.Tensor, aligned: torch.Tensor, ego_motion: torch
     step = torch.where(flat, torch.ones_like(out), out)
     to_edge = torch.where(flat, torch.full_like(out, 1e6), torch.where(out > 0, hi - ends, lo - ends) / step)
     cap = reach * torch.sqrt((ego_motion[:, 0:2] ** 2).sum(-1))[:, None, None]  # [B, 1, 1]
-    length = torch.where(on_edge & inside, torch.minimum(to_edge.min(-1).values.clamp_min(0.0), cap),
-                         torch.zeros_like(cap.expand_as(inside)))  # [B, M, 2]
+    length = share * torch.where(inside, torch.minimum(to_edge.min(-1).values.clamp_min(0.0), cap),
+                                 torch.zeros_like(share))  # [B, M, 2]: first, last
     new_ends = ends + length[..., None] * out
-    longer = resample(torch.cat([new_ends[..., 0:1, :], aligned, new_ends[..., 1:2, :]], -2), aligned.shape[-2])
-    return torch.where((length > 0).any(-1)[..., None, None], longer, aligned)
+    arc = arc_lengths(aligned)  # [B, M, Q]
+    grown = arc[..., -1:] + length.sum(-1, keepdim=True)
+    at = arc * (grown / arc[..., -1:])  # proportional positions on the longer polyline, from its new start
+    return along(torch.cat([new_ends[..., 0:1, :], aligned, new_ends[..., 1:2, :]], -2), at)
 
 
-def resample(vertices: torch.Tensor, num: int) -> torch.Tensor:
-    """Polylines ``[..., V, 2]`` -> ``num`` points evenly spaced by arc length, ends kept."""
+def _segments(vertices: torch.Tensor) -> torch.Tensor:
+    """Segment lengths ``[..., V-1]`` of polylines ``[..., V, 2]``, at least 1e-6 (no division by zero)."""
     # (a clamp, not "+ eps": the ONNX exporter folds a tiny added constant away)
-    seg = torch.sqrt(((vertices[..., 1:, :] - vertices[..., :-1, :]) ** 2).sum(-1).clamp_min(1e-12))  # [..., V-1]
+    return torch.sqrt(((vertices[..., 1:, :] - vertices[..., :-1, :]) ** 2).sum(-1).clamp_min(1e-12))
+
+
+def arc_lengths(vertices: torch.Tensor) -> torch.Tensor:
+    """Arc length ``[..., V]`` of each vertex of polylines ``[..., V, 2]`` from the first."""
+    seg = _segments(vertices)
+    return torch.cat([torch.zeros_like(seg[..., :1]), seg.cumsum(-1)], -1)
+
+
+def along(vertices: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+    """Points at arc lengths ``at [..., K]`` along polylines ``[..., V, 2]`` (clamped to their ends)."""
+    seg = _segments(vertices)  # [..., V-1], never zero (float32 cumulative sums can make a difference of them zero)
     cum = torch.cat([torch.zeros_like(seg[..., :1]), seg.cumsum(-1)], -1)  # [..., V]
-    at = cum[..., -1:] * torch.linspace(0.0, 1.0, num, dtype=vertices.dtype)  # [..., num] arc lengths wanted
     idx = ((cum[..., None, :-1] <= at[..., :, None]).sum(-1) - 1).clamp(0, seg.shape[-1] - 1)  # segment of each
     frac = ((at - cum.gather(-1, idx)) / seg.gather(-1, idx)).clamp(0.0, 1.0)
     xy = idx[..., None].expand(*idx.shape, 2)

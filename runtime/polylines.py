@@ -1,4 +1,5 @@
-"""Vectorised polyline clipping to an axis-aligned BEV rectangle and arc-length resampling.
+"""Vectorised polyline clipping to an axis-aligned BEV rectangle, arc-length resampling, and
+point-to-polyline distances.
 
 Polylines travel as one concatenated point array plus offsets (``points[off[i]:off[i+1]]``
 is polyline ``i``), so that a whole map is clipped and resampled without Python loops.
@@ -69,3 +70,12 @@ def resample_pieces(seg_start: np.ndarray, seg_end: np.ndarray, piece: np.ndarra
     u = np.clip(np.nan_to_num(u), 0.0, 1.0)[..., None]
     pts = seg_start[seg] + u * (seg_end[seg] - seg_start[seg])
     return pts, length
+
+
+def point_to_polyline(points: np.ndarray, lines: np.ndarray) -> np.ndarray:
+    """Distances ``[K, n]`` from the points ``[K, n, 2]`` to the polylines ``[K, q, 2]`` (pairwise per K)."""
+    a, b = lines[:, None, :-1], lines[:, None, 1:]  # [K, 1, q-1, 2]
+    ab = b - a
+    p = points[:, :, None, :]  # [K, n, 1, 2]
+    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-9), 0.0, 1.0)  # [K, n, q-1]
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1).min(-1)

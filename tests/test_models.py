@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 
 from conftest import NUSCENES_0061  # noqa: E402
 from sparseworld.models.cost import stage_flops, stage_parameters  # noqa: E402
-from sparseworld.models.gia import align_agents, align_map, continue_map, resample  # noqa: E402
+from sparseworld.models.gia import align_agents, align_map, continue_map  # noqa: E402
 from sparseworld.models.inputs import example_inputs, torch_dtype  # noqa: E402
 from sparseworld.models.stages import STAGE_CLASSES, build_stages  # noqa: E402
 from sparseworld.runtime import load_scene  # noqa: E402
@@ -79,7 +79,7 @@ def test_map_gia_continues_edge_cut_polylines_into_the_next_patch():
     slanted = _line(0.0, 30.0, 0.0, 6.0)  # reaches the front edge at 11.3 deg
     out = _continued([lane, inner, slanted], [5.0, 0.0, 0.0])
     torch.testing.assert_close(out[0], _line(-35.0, 30.0, 2.0, 2.0), atol=1e-4, rtol=0)
-    torch.testing.assert_close(out[1], inner - torch.tensor([5.0, 0.0]), atol=0, rtol=0)  # untouched
+    torch.testing.assert_close(out[1], inner - torch.tensor([5.0, 0.0]), atol=1e-5, rtol=0)  # untouched
     # slanted: its end moves from x' = 25 to x' = 30 along its own direction (1 m of y per 5 m of x)
     torch.testing.assert_close(out[2, -1], torch.tensor([30.0, 7.0]), atol=1e-4, rtol=0)
     torch.testing.assert_close(out[2, 0], torch.tensor([-5.0, 0.0]), atol=1e-4, rtol=0)
@@ -88,9 +88,15 @@ def test_map_gia_continues_edge_cut_polylines_into_the_next_patch():
     # the ego turning in place: no displacement, no reach, nothing changed
     still = _continued([lane, slanted], [0.0, 0.0, 0.3])
     aligned = align_map(torch.stack([lane, slanted])[None].reshape(1, 2, -1), torch.tensor([[0.0, 0.0, 0.3]]))
-    torch.testing.assert_close(still, aligned.reshape(2, 20, 2), atol=0, rtol=0)
-    bent = torch.cat([_line(0.0, 10.0, 0.0, 0.0, 11), _line(10.0, 10.0, 1.0, 9.0, 9)])  # an L: resampling cuts it
-    torch.testing.assert_close(resample(bent, 20)[[0, -1]], bent[[0, -1]])
+    torch.testing.assert_close(still, aligned.reshape(2, 20, 2), atol=1e-5, rtol=0)
+    # a bent element keeps its corner; the points slide along it in proportion
+    bent = torch.cat([_line(0.0, 10.0, 0.0, 0.0, 11), _line(10.0, 10.0, 1.0, 9.0, 9)])  # an L up to y = 9
+    b = _continued([bent + torch.tensor([10.0, 6.0])], [0.0, 2.0, 0.0])[0]  # ends on the edge y = 15, ego 2 m left
+    torch.testing.assert_close(b[-1], torch.tensor([20.0, 15.0]), atol=1e-4, rtol=0)  # grown by the 2 m it moved
+    torch.testing.assert_close(b[10], torch.tensor([20.0, 4.0 + 10 * 21 / 19 - 10.0]), atol=1e-4, rtol=0)  # 21 m, was 19
+    # continuous: an end just inside the tolerance band grows by a sliver, not by the full reach
+    near = _continued([_line(0.0, 29.5 + 1e-3, 0.0, 0.0)], [3.0, 0.0, 0.0])[0]  # 0.499 m from the edge
+    assert 0.0 < near[-1, 0].item() - (29.5 + 1e-3 - 3.0) < 0.01
     # reach: at most twice the displacement (an end nearly parallel to the edge it crosses: 5 m to it)
     grazing = _line(0.0, 20.0, 13.0, 15.0)  # cut at the side edge y = 15, heading 5.7 deg off the x axis
     g = _continued([grazing], [0.0, 0.5, 0.0])[0]

@@ -38,6 +38,7 @@ from sparseworld.runtime.errors import SparseWorldError
 from sparseworld.runtime.feeds import frame_feeds
 from sparseworld.runtime.frames import Frame, build_frame, keyframe_steps, keyframe_stride
 from sparseworld.runtime.noise import NoiseConfig
+from sparseworld.runtime.polylines import point_to_polyline
 from sparseworld.runtime.scenes import load_scene, scene_files
 from sparseworld.runtime.spec import FORECAST_STEPS
 
@@ -150,15 +151,6 @@ def frame_record(frame: Frame, cfg: ModelConfig) -> dict[str, np.ndarray]:
     return rec
 
 
-def _point_to_polyline(points: np.ndarray, lines: np.ndarray) -> np.ndarray:
-    """Distances ``[K, n]`` from the points ``[K, n, 2]`` to the polylines ``[K, q, 2]`` (pairwise per K)."""
-    a, b = lines[:, None, :-1], lines[:, None, 1:]  # [K, 1, q-1, 2]
-    ab = b - a
-    p = points[:, :, None, :]  # [K, n, 1, 2]
-    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-9), 0.0, 1.0)  # [K, n, q-1]
-    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1).min(-1)
-
-
 def match_map(cur: np.ndarray, cur_cls: np.ndarray, cur_mask: np.ndarray, fut: np.ndarray, fut_cls: np.ndarray,
               fut_mask: np.ndarray) -> list[tuple[int, int]]:
     """One-to-one (current slot, future slot) pairs of overlapping polylines of the same class."""
@@ -172,8 +164,8 @@ def match_map(cur: np.ndarray, cur_cls: np.ndarray, cur_mask: np.ndarray, fut: n
     g_idx, s_idx = np.nonzero(near & (fut_cls[fi][:, None] == cur_cls[ci][None, :]))
     if len(g_idx) == 0:
         return []
-    frac_fc = (_point_to_polyline(f[g_idx], c[s_idx]) <= MAP_MATCH_DISTANCE).mean(1)
-    frac_cf = (_point_to_polyline(c[s_idx], f[g_idx]) <= MAP_MATCH_DISTANCE).mean(1)
+    frac_fc = (point_to_polyline(f[g_idx], c[s_idx]) <= MAP_MATCH_DISTANCE).mean(1)
+    frac_cf = (point_to_polyline(c[s_idx], f[g_idx]) <= MAP_MATCH_DISTANCE).mean(1)
     overlap = np.maximum(frac_fc, frac_cf)
     pairs, used_c, used_f = [], set(), set()
     for k in np.argsort(-overlap, kind="stable"):
