@@ -63,7 +63,7 @@ def continue_map(current: torch.Tensor, aligned: torch.Tensor, ego_motion: torch
     share = (1.0 - to_edge_now / edge_tol).clamp(0.0, 1.0)
     ends = torch.stack([aligned[..., 0, :], aligned[..., -1, :]], -2)
     out = torch.stack([aligned[..., 0, :] - aligned[..., 1, :], aligned[..., -1, :] - aligned[..., -2, :]], -2)
-    out = out / torch.sqrt((out * out).sum(-1, keepdim=True).clamp_min(1e-12))  # unit outward directions
+    out = out / _length(out)[..., None]  # unit outward directions
     inside = ((ends >= lo) & (ends <= hi)).all(-1)
     flat = out.abs() < 1e-6
     step = torch.where(flat, torch.ones_like(out), out)
@@ -78,10 +78,15 @@ def continue_map(current: torch.Tensor, aligned: torch.Tensor, ego_motion: torch
     return along(torch.cat([new_ends[..., 0:1, :], aligned, new_ends[..., 1:2, :]], -2), at)
 
 
-def _segments(vertices: torch.Tensor) -> torch.Tensor:
-    """Segment lengths ``[..., V-1]`` of polylines ``[..., V, 2]``, at least 1e-6 (no division by zero)."""
+def _length(v: torch.Tensor) -> torch.Tensor:
+    """Lengths ``[...]`` of vectors ``[..., 2]``, at least 1e-6 (no division by zero)."""
     # (a clamp, not "+ eps": the ONNX exporter folds a tiny added constant away)
-    return torch.sqrt(((vertices[..., 1:, :] - vertices[..., :-1, :]) ** 2).sum(-1).clamp_min(1e-12))
+    return torch.sqrt((v * v).sum(-1).clamp_min(1e-12))
+
+
+def _segments(vertices: torch.Tensor) -> torch.Tensor:
+    """Segment lengths ``[..., V-1]`` of polylines ``[..., V, 2]``, at least 1e-6."""
+    return _length(vertices[..., 1:, :] - vertices[..., :-1, :])
 
 
 def arc_lengths(vertices: torch.Tensor) -> torch.Tensor:

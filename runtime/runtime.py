@@ -160,17 +160,11 @@ class Runtime:
         timings["total"] = (t_end - t0) * 1e3
         timings["host"] = timings["total"] - timings["ats"] - sum(r.timings.values()) * 1e3
         timings["rollout_host"] = r.rollout_host * 1e3  # the part of "host" inside the rollout (IGT)
-        f = cfg.future_steps
-        forecast_agents = AgentSet(anchors=r.forecast_agent_anchor.astype(np.float32),
-                                   cls=np.broadcast_to(a.cls, (f, len(a.cls))).copy(),
-                                   track_id=np.broadcast_to(a.track_id, (f, len(a.cls))).copy(),
-                                   score=np.stack([s["next_agent_score"][0] for s in r.future]),
-                                   mask=np.broadcast_to(a.mask, (f, len(a.mask))).copy(), dropped=np.zeros(f, int))
-        m = frame.map  # slot i of each horizon: the forecast of the frame's element i
-        forecast_map = MapSet(points=r.forecast_map_points.astype(np.float32),
-                              cls=np.broadcast_to(m.cls, (f, len(m.cls))).copy(),
-                              score=np.stack([s["next_map_score"][0] for s in r.future]),
-                              mask=np.broadcast_to(m.mask, (f, len(m.mask))).copy(), dropped=np.zeros(f, int))
+        m = frame.map  # slot i of each horizon: the forecast of the frame's instance i
+        forecast_agents = stack_sets([AgentSet(r.forecast_agent_anchor[h].astype(np.float32), a.cls, a.track_id,
+                                               s["next_agent_score"][0], a.mask, 0) for h, s in enumerate(r.future)])
+        forecast_map = stack_sets([MapSet(r.forecast_map_points[h].astype(np.float32), m.cls, s["next_map_score"][0],
+                                          m.mask, 0) for h, s in enumerate(r.future)])
         return StepResult(frame.scene_id, frame.timestamp, forecast_agents, forecast_map, r.future_pose,
                           MotionForecast(r.base["motion"][0], r.base["motion_score"][0]),
                           MotionForecast(r.refined_motion["motion"][0], r.refined_motion["motion_score"][0]),

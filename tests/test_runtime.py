@@ -400,14 +400,13 @@ class _AllocatedOnce:
     tracemalloc sees during a step is the frame loop's own host work."""
 
     def __init__(self, cfg, fast_k):
-        from dataclasses import replace
-
         from sparseworld.runtime.contracts import CONTRACTS
+        from sparseworld.runtime.fastpath import TopKSlots
         from sparseworld.runtime.manifest import FAST_STAGES
 
-        self.out = {stage: {t.name: np.zeros(t.resolve(replace(cfg, num_agents=fast_k) if fast_k and stage in
-                                                      FAST_STAGES else cfg), t.dtype) for t in c.outputs}
-                    for stage, c in CONTRACTS.items()}
+        small = TopKSlots(cfg, fast_k).small if fast_k else cfg  # the K-slot graphs' config
+        self.out = {stage: {t.name: np.zeros(t.resolve(small if stage in FAST_STAGES else cfg), t.dtype)
+                            for t in c.outputs} for stage, c in CONTRACTS.items()}
 
     def run(self, stage, feeds):
         return self.out[stage]

@@ -1,7 +1,7 @@
 """Reference predictors that need no model: copy & paste, projection, constant velocity.
 
-Each takes a :class:`Frame` and returns a :class:`Prediction` (current ego frame, see ``runtime/predictions.py``); ``t`` is
-the frame's time, ``T_h`` the TRUE ego pose at ``t + h`` (``frame.gt.ego_future``), which
+Each takes a :class:`Frame` and returns a :class:`Prediction` (current ego frame, see
+``runtime/predictions.py``); ``t`` is the frame's time, ``T_h`` the TRUE ego pose at ``t + h`` (``frame.gt.ego_future``), which
 the references use by definition.
 
 - ``copy-paste``: the 0 s instances reused at every future time as the ego sees them, i.e.
@@ -40,8 +40,7 @@ def copy_paste(frame: Frame) -> Prediction:
 
 
 def projection(frame: Frame) -> Prediction:
-    return Prediction(frame.agents, stack_sets([frame.agents] * FORECAST_STEPS), frame.map,
-                      stack_sets([frame.map] * FORECAST_STEPS))
+    return Prediction(frame.agents, stack_sets([frame.agents] * FORECAST_STEPS), frame.map, _held_map(frame))
 
 
 def constant_velocity(frame: Frame) -> Prediction:
@@ -58,8 +57,7 @@ def constant_velocity(frame: Frame) -> Prediction:
     motion = MotionForecast(trajs.astype(np.float32), frame.agents.mask[:, None].astype(np.float32))
     t_plan = KEYFRAME_DT * np.arange(1, PLAN_STEPS + 1)
     plan = plan_from(selected=frame.ego.velocity[None] * t_plan[:, None])
-    return Prediction(frame.agents, stack_sets(agents), frame.map, stack_sets([frame.map] * FORECAST_STEPS), motion,
-                      plan)
+    return Prediction(frame.agents, stack_sets(agents), frame.map, _held_map(frame), motion, plan)
 
 
 REFERENCES: dict[str, Predictor] = {
@@ -81,6 +79,11 @@ def _moved_agents(a: AgentSet, move: Callable[[np.ndarray, int], np.ndarray], h:
     anchors = a.anchors.copy()
     anchors[a.mask] = move(a.anchors[a.mask], h)
     return AgentSet(anchors, a.cls, a.track_id, a.score, a.mask, a.dropped)
+
+
+def _held_map(frame: Frame) -> MapSet:
+    """The 0 s map at every horizon, where it is (the map is static)."""
+    return stack_sets([frame.map] * FORECAST_STEPS)
 
 
 def _moved_map(m: MapSet, pose: np.ndarray) -> MapSet:
