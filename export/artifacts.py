@@ -143,12 +143,13 @@ def _closing_table(data: dict, reports: dict[str, LadderReport]) -> str:
     text = format_table(["stage", "prec", "file", "KiB", "nodes", "max abs", "min cos", "parity"], rows)
     lines = [text, ""]
     for precision, rep in reports.items():
-        drift = ", ".join(f"{d:.1e}" for d in rep.drift_agents)
+        drift = " / ".join(", ".join(f"{d:.1e}" for d in ds) for ds in (rep.drift_agents, rep.drift_map))
+        drift += f" ({rep.map_steps_apart} map steps after the plans parted left out)" if rep.map_steps_apart else ""
         agree = ", ".join(f"{k} {v:.1%}" for k, v in rep.agreement.items())
         fmap = rep.forecast_map
         ties = sum(rep.near_ties.values())
         agree += f" ({ties} near-tie plan choices not gated)" if ties else ""
-        lines.append(f"{precision}: rollout drift per step (agents, m): {drift}; decisions: {agree}; forecast mAP "
+        lines.append(f"{precision}: rollout drift per step (agents / map, m): {drift}; decisions: {agree}; forecast mAP "
                      f"{100 * fmap['candidate']:.1f} (PyTorch {100 * fmap['reference']:.1f}); "
                      f"{rep.frames} frames -> {'PASS' if rep.passed else 'FAIL'}")
         lines += [f"  FAIL {f}" for f in rep.failures]

@@ -41,6 +41,8 @@ INT8_MAX_DRIFT = 0.05
 INT8_MIN_AGREEMENT = 0.99
 MAX_MAP_LOSS_POINTS = 1.0  # forecast mAP of a reduced path vs fp32, in points
 DECISIVE_MARGIN = 0.01  # task level: plan choices the reference makes by less probability are near ties
+# task level: a rollout step whose predicted ego pose differs by more (m, rad) follows another plan
+SAME_POSE = 1e-3
 
 
 def forecast_map(results: list[RolloutResult], frames: list[Frame]) -> float:
@@ -120,6 +122,7 @@ class LadderReport:
     agreement: dict[str, float] = field(default_factory=dict)  # decision -> fraction of frames/agents
     forecast_map: dict[str, float] = field(default_factory=dict)  # "reference" / "candidate": forecast mAP (0-1)
     near_ties: dict[str, int] = field(default_factory=dict)  # task level: frames whose plan choice was a near tie
+    map_steps_apart: int = 0  # task level: rollout steps (frames x steps) left out of the map drift, see run_ladder
     frames: int = 0
     failures: list[str] = field(default_factory=list)
 
@@ -138,6 +141,7 @@ class LadderReport:
         return {"precision": self.precision, "frames": self.frames, "passed": self.passed,
                 "failures": self.failures, "drift_agents_m": self.drift_agents, "drift_map_m": self.drift_map,
                 "agreement": self.agreement, "forecast_mAP": self.forecast_map, "plan_near_ties": self.near_ties,
+                "map_steps_apart": self.map_steps_apart,
                 "stages": {s: self.stage_summary(s) for s in CONTRACTS},
                 "outputs": [p.__dict__ for p in self.parity]}
 
@@ -237,12 +241,19 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
     # rung 2
     drift_a = np.zeros(cfg.future_steps)
     drift_m = np.zeros(cfg.future_steps)
-    agree = {"base motion mode": [], "refined motion mode": [], "base plan mode": [], "refined plan mode": []}
-    ties = {"base plan mode": 0, "refined plan mode": 0}
+    agree = {"base motion mode": [], "refined motion mode": [], "base plan mode": [], "rollout plan mode": [],
+             "refined plan mode": []}
+    ties = {"base plan mode": 0, "rollout plan mode": 0, "refined plan mode": 0}
     for frame, ref, got in zip(frames, ref_results, got_results):
         am, mm = frame.agents.mask, frame.map.mask
         da = np.linalg.norm(ref.forecast_agent_anchor[:, am, :2] - got.forecast_agent_anchor[:, am, :2], axis=-1)
         dm = _map_drift(ref.forecast_map_points[:, mm], got.forecast_map_points[:, mm])
+        # map GIA follows the predicted ego motion: once the rollout's plans part (a decision,
+        # gated below), the maps may part too; reduced paths' map drift counts the steps before
+        apart = ~np.logical_and.accumulate((np.abs(ref.future_pose - got.future_pose) <= SAME_POSE).all(-1))
+        if not exact:
+            dm[apart] = 0.0
+            report.map_steps_apart += int(apart.sum())
         drift_a = np.maximum(drift_a, da.reshape(cfg.future_steps, -1).max(axis=1, initial=0.0))
         drift_m = np.maximum(drift_m, dm.reshape(cfg.future_steps, -1).max(axis=1, initial=0.0))
         for key, r, g in (("base motion mode", ref.base, got.base),
@@ -250,8 +261,9 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
             agree[key] += list(r["motion_score"][0, am].argmax(-1) == g["motion_score"][0, am].argmax(-1))
         cmd = frame.ego.command
         margin = 0.0 if exact else DECISIVE_MARGIN
-        for key, r, g in (("base plan mode", ref.base, got.base), ("refined plan mode", ref.refined_plan,
-                                                                  got.refined_plan)):
+        plans = [("base plan mode", ref.base, got.base), ("refined plan mode", ref.refined_plan, got.refined_plan)]
+        plans += [("rollout plan mode", r, g) for r, g, off in zip(ref.future, got.future, apart) if exact or not off]
+        for key, r, g in plans:
             same = _plan_agrees(r, g, cmd, margin)
             if same is None:
                 ties[key] += 1

@@ -90,6 +90,12 @@ def zero_init(layer: nn.Linear) -> nn.Linear:
     return layer
 
 
+def zero_last(head: nn.Sequential) -> nn.Sequential:
+    """``head`` with its last linear layer zeroed (:func:`zero_init`)."""
+    zero_init(head[-1])
+    return head
+
+
 def mlp(in_dims: int, out_dims: int, hidden: int | None = None, layers: int = 2) -> nn.Sequential:
     """SparseDrive's linear-ReLU-LayerNorm stack, ending in a plain linear layer."""
     hidden = hidden or max(in_dims, out_dims)

@@ -19,7 +19,7 @@ from torch import nn
 from sparseworld.runtime.config import ModelConfig
 
 from .encoders import AgentAnchorEncoder, MapAnchorEncoder, ego_anchor
-from .layers import FFN, AttentionBlock, gather_tokens, mlp, slot_attention, slot_context
+from .layers import FFN, AttentionBlock, gather_tokens, mlp, slot_attention, slot_context, zero_last
 
 
 def _unicycle(speed: float, yaw_rate: float, steps: int, dt: float) -> torch.Tensor:
@@ -116,7 +116,7 @@ class MotionHead(nn.Module):
         d, k, t = cfg.embed_dims, cfg.motion_modes, cfg.motion_steps
         self.register_buffer("anchors", default_motion_anchors(cfg))  # [K, T, 2]
         self.mode_embed = mlp(2 * t, d)
-        self.reg = mlp(d, 2 * t)
+        self.reg = zero_last(mlp(d, 2 * t))  # untrained: the mode anchors
         self.cls = mlp(d, 1)
         self.shape = (k, t)
 
@@ -142,7 +142,7 @@ class PlanHead(nn.Module):
         self.register_buffer("command_eye", torch.eye(cfg.num_commands), persistent=False)
         self.mode_embed = mlp(2 * cfg.plan_steps, d)
         self.command_embed = nn.Embedding(cfg.num_commands, d)
-        self.reg = mlp(d, 2 * cfg.plan_steps)
+        self.reg = zero_last(mlp(d, 2 * cfg.plan_steps))  # untrained: the mode anchors
         self.cls = mlp(d, 1)
         self.status = mlp(d, 3)
 

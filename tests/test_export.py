@@ -115,6 +115,33 @@ def test_a_perturbed_weight_fails_validation(exported, tmp_path, sequences):
     assert not any(f.startswith("baseline_head.") for f in report.failures)
 
 
+def test_reduced_paths_leave_out_map_drift_once_the_rollout_plans_part(exported, sequences):
+    """Map GIA follows the predicted ego motion: a reduced path whose FMP plans 5 cm further is
+    not charged map drift after that step (counted instead), and its plan choices still agree."""
+    _, stages, _ = exported
+    p = CFG.plan_steps
+
+    class Further:
+        def __init__(self, runner):
+            self.runner = runner
+
+        def run(self, stage, feeds):
+            out = self.runner.run(stage, feeds)
+            if stage == "future_planner":
+                out = {**out, "action": out["action"].copy()}
+                out["action"][0, 2:2 + 2 * p:2] += 0.05  # every waypoint 5 cm further ahead
+            return out
+
+    reference = TorchRunner(stages)
+    report = run_ladder(CFG, reference, Further(TorchRunner(stages)), sequences, precision="int8")
+    frames = sum(map(len, sequences))
+    assert report.map_steps_apart == frames * (CFG.future_steps - 1)  # every step after the first FMP plan
+    assert report.drift_map[1:] == [0.0] * (CFG.future_steps - 1)
+    assert report.agreement["rollout plan mode"] == 1.0
+    exact = run_ladder(CFG, reference, Further(TorchRunner(stages)), sequences)
+    assert exact.map_steps_apart == 0 and not exact.passed  # fp32 is held to everything
+
+
 def test_failed_export_leaves_no_manifest(tmp_path, monkeypatch):
     import sparseworld.export.artifacts as artifacts
 

@@ -61,6 +61,19 @@ def test_focal_loss_known_values():
     assert L.focal_loss(prob, target, torch.zeros(3, dtype=torch.bool)).item() == 0.0
 
 
+def test_soft_focal_loss_and_forecast_quality():
+    prob, mask = torch.tensor([0.5, 0.8]), torch.ones(2, dtype=torch.bool)
+    target = torch.tensor([0.5, 0.25])  # a soft target met exactly costs nothing
+    expected = np.mean([0.0, -(0.25 * math.log(0.8) + 0.75 * math.log(0.2)) * 0.55 ** 2])
+    assert L.focal_loss(prob, target, mask).item() == pytest.approx(expected, rel=1e-5)
+    centre = torch.zeros(1, 4, 2, requires_grad=True)
+    target_xy = torch.tensor([[[0.3, 0.0], [0.0, 1.5], [3.0, 4.0], [0.0, 0.1]]])  # 0.3, 1.5, 5 and 0.1 m off
+    found = torch.tensor([[True, True, True, False]])
+    quality = L.forecast_quality(centre, target_xy, found)
+    assert quality.tolist() == [[1.0, 0.5, 0.0, 0.0]]  # thresholds 0.5, 1, 2, 4 m met; a lost track scores 0
+    assert not quality.requires_grad
+
+
 def test_forecast_losses_mask_and_direction():
     pts = torch.rand(1, 3, 5, 2)
     target = pts.flip(-2).clone()  # the same polylines in the other point order

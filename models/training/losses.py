@@ -7,9 +7,12 @@
   predicted ego status.
 - Forecasting (world model): agents supervised by track identity, map elements by matched
   polylines (targets aligned to the slots by ``data.frame_record``): focal loss on the
-  confidence of every occupied slot (target 1 where the slot's instance is still perceived
-  at that horizon), weighted L1 on the matched anchors, the Chamfer distance to the matched
-  polylines (the distance the map AP thresholds; independent of the point order and spacing).
+  confidence of every occupied slot, weighted L1 on the matched anchors, the Chamfer
+  distance to the matched polylines (the distance the map AP thresholds; independent of the
+  point order and spacing). A map element's confidence target is 1 where it is still
+  perceived at that horizon; an agent's is the quality of its forecast (the share of the
+  mAP's distance thresholds it meets, ``forecast_quality``; quality focal loss), since the
+  AP ranks forecasts by confidence: a sure but misplaced forecast costs as much as a miss.
 
 All positions are compared in the current ego frame (predictions of the predicted ego
 frames are carried back with the rollout's own ego poses, as the runtime does).
@@ -19,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+
+from sparseworld.evaluation.detection import DIST_THRESHOLDS
 
 _P_EPS = 1e-6
 
@@ -91,16 +96,24 @@ def status_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().sum(-1).mean()
 
 
-def focal_loss(prob: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gamma: float = 2.0,
-               alpha: float = 0.5) -> torch.Tensor:
-    """Sigmoid focal loss computed from probabilities, mean over ``mask``."""
+def focal_loss(prob: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
+    """Sigmoid focal loss computed from probabilities, mean over ``mask``. ``target`` in [0, 1]:
+    a soft target is the quality focal loss (GFL: binary cross-entropy times ``|target - prob|
+    ** gamma``); for 0 / 1 targets that is the focal loss with alpha 0.5, doubled."""
     p = prob.clamp(_P_EPS, 1 - _P_EPS)
     t = target.to(p.dtype)
-    p_t = p * t + (1 - p) * (1 - t)
-    a_t = alpha * t + (1 - alpha) * (1 - t)
-    loss = -a_t * (1 - p_t) ** gamma * torch.log(p_t)
+    loss = -(t * torch.log(p) + (1 - t) * torch.log1p(-p)) * (t - p).abs() ** gamma
     m = mask.to(p.dtype)
-    return 2.0 * _mean((loss * m).sum(), m.sum())  # x2: alpha 0.5 halves both classes
+    return _mean((loss * m).sum(), m.sum())
+
+
+def forecast_quality(centre: torch.Tensor, target: torch.Tensor, found: torch.Tensor) -> torch.Tensor:
+    """The confidence target of forecast agents ``[B, A]``: for an agent still perceived, the
+    share of the agent mAP's centre-distance thresholds its forecast centre meets (what the
+    score must rank for the AP), else 0; no gradient."""
+    dist = torch.sqrt(((centre.detach() - target) ** 2).sum(-1))  # [B, A]
+    met = torch.stack([dist < th for th in DIST_THRESHOLDS], -1).to(centre.dtype).mean(-1)
+    return met * found.to(centre.dtype)
 
 
 def agent_forecast_loss(anchor, score, target, found, valid):
@@ -108,7 +121,7 @@ def agent_forecast_loss(anchor, score, target, found, valid):
     w = anchor.new_tensor(ANCHOR_WEIGHTS)
     pos = found & valid
     reg = _mean(((anchor - target).abs() * w).sum(-1)[pos].sum(), pos.sum())
-    cls = focal_loss(score, pos, valid)
+    cls = focal_loss(score, forecast_quality(anchor[..., 0:2], target[..., 0:2], pos), valid)
     return reg, cls
 
 
