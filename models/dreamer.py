@@ -8,9 +8,9 @@ cross-attention on the embeddings of the pre-projected anchors; cross-attention 
 Fourier-embedded action condition; FFN. Heads: confidence and anchor refinement, whose
 last layers start at zero, so that an untrained dreamer forecasts by GIA alone (agents:
 constant velocity plus ego motion; map: ego motion, edge-cut polylines continued into
-the view, ``gia.continue_map``). A map element's confidence is a learned change of its
-current confidence's logit (elements stay as sure as they were unless the decoder learns
-otherwise).
+the view, ``gia.continue_map``). An instance's confidence is a learned change of its
+current confidence's logit (instances stay as sure as they were unless the decoder learns
+otherwise; training asks of an agent's the quality of its forecast).
 """
 from __future__ import annotations
 
@@ -21,7 +21,13 @@ from sparseworld.runtime.config import ModelConfig
 
 from .encoders import AgentAnchorEncoder, MapAnchorEncoder, ego_anchor
 from .gia import align_agents, align_map, continue_map
-from .layers import FFN, AttentionBlock, FourierEmbed, mlp, slot_attention, slot_context, zero_init
+from .layers import FFN, AttentionBlock, FourierEmbed, mlp, slot_attention, slot_context, zero_last
+
+
+def _logit(score: torch.Tensor) -> torch.Tensor:
+    """The logit of a confidence, clamped to [1e-3, 1 - 1e-3] (a sure input stays finite)."""
+    p = score.clamp(1e-3, 1.0 - 1e-3)
+    return torch.log(p) - torch.log1p(-p)
 
 
 class DecoderLayer(nn.Module):
@@ -33,11 +39,6 @@ class DecoderLayer(nn.Module):
         self.anchor = AttentionBlock(d, h) if anchor_attention else None
         self.action = AttentionBlock(d, h)
         self.ffn = FFN(d, cfg.ffn_dims)
-
-
-def _zero_last(head: nn.Sequential) -> nn.Sequential:
-    zero_init(head[-1])
-    return head
 
 
 class SparseDreamer(nn.Module):
@@ -54,11 +55,10 @@ class SparseDreamer(nn.Module):
         self.waypoint_step = nn.Parameter(torch.zeros(cfg.plan_steps, d))
         self.command_embed = nn.Linear(cfg.num_commands, d)
         self.layers = nn.ModuleList(DecoderLayer(cfg, anchor_attention=i > 0) for i in range(cfg.decoder_layers))
-        self.agent_cls = mlp(d, 1)
-        self.agent_reg = _zero_last(mlp(d, 11))
-        self.map_cls = _zero_last(mlp(d, 1))  # a change of the element's confidence logit
-        self.map_reg = _zero_last(mlp(d, 2 * cfg.map_points))
-        self.score_bias = nn.Parameter(torch.tensor(3.0))  # initial confidence sigmoid(3) ~ 0.95
+        self.agent_cls = zero_last(mlp(d, 1))  # a change of the agent's confidence logit
+        self.agent_reg = zero_last(mlp(d, 11))
+        self.map_cls = zero_last(mlp(d, 1))  # a change of the element's confidence logit
+        self.map_reg = zero_last(mlp(d, 2 * cfg.map_points))
 
     def _action_tokens(self, action: torch.Tensor) -> torch.Tensor:
         """The action condition as P + 2 tokens: velocity, each waypoint, command."""
@@ -103,8 +103,7 @@ class SparseDreamer(nn.Module):
         anchor = agents_gia + self.agent_reg(x_agent)
         yaw = anchor[..., 6:8] / anchor[..., 6:8].norm(dim=-1, keepdim=True).clamp_min(1e-6)
         anchor = torch.cat([anchor[..., :6], yaw, anchor[..., 8:]], -1)
-        agent_score = torch.sigmoid(self.agent_cls(x_agent)[..., 0] + self.score_bias)
+        agent_score_next = torch.sigmoid(self.agent_cls(x_agent)[..., 0] + _logit(agent_score))
         map_next = map_gia + self.map_reg(x_map)
-        prior = map_score.clamp(1e-3, 1.0 - 1e-3)
-        map_score_next = torch.sigmoid(self.map_cls(x_map)[..., 0] + torch.log(prior) - torch.log1p(-prior))
-        return anchor, x_agent, agent_score, map_next, x_map, map_score_next, x_ego
+        map_score_next = torch.sigmoid(self.map_cls(x_map)[..., 0] + _logit(map_score))
+        return anchor, x_agent, agent_score_next, map_next, x_map, map_score_next, x_ego

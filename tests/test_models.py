@@ -179,6 +179,27 @@ def test_padding_perturbation_is_seen_by_an_unmasked_check(built):
     assert not torch.allclose(a, b)
 
 
+def test_untrained_heads_start_from_their_priors():
+    """Untrained, the dreamer keeps every confidence (as GIA keeps the boxes) and the planner's
+    heads return their mode anchors: a random-init model forecasts like the references."""
+    cfg = get_config("tiny")
+    stages = build_stages(cfg, seed=0)
+    inputs = example_inputs("dreamer_step", cfg, seed=1)
+    head_in = example_inputs("baseline_head", cfg, seed=1)
+    with torch.no_grad():
+        dream = dict(zip(CONTRACTS["dreamer_step"].output_names, stages["dreamer_step"](*inputs.values())))
+        head = dict(zip(CONTRACTS["baseline_head"].output_names, stages["baseline_head"](*head_in.values())))
+    for name in ("agent_score", "map_score"):
+        torch.testing.assert_close(dream[f"next_{name}"], inputs[name].clamp(1e-3, 1 - 1e-3))
+    plan_head, motion_head = stages["baseline_head"].plan, stages["baseline_head"].motion
+    torch.testing.assert_close(head["plan"][0], plan_head.anchors)
+    anchor = head_in["agent_anchor"][0]  # [A, 11]
+    s, c = anchor[:, 6, None, None], anchor[:, 7, None, None]
+    x, y = motion_head.anchors[None, ..., 0], motion_head.anchors[None, ..., 1]  # mode anchors, agent heading frame
+    expected = torch.stack([c * x - s * y, s * x + c * y], -1) + anchor[:, None, None, 0:2]
+    torch.testing.assert_close(head["motion"][0], expected)
+
+
 def test_analytic_flops_match_the_flop_counter():
     from torch.nn.attention import SDPBackend, sdpa_kernel
     from torch.utils.flop_counter import FlopCounterMode
