@@ -1,10 +1,14 @@
 """int8 graphs of the heavy stages (onnxruntime dynamic quantization).
 
-Recipe measured on this CPU (AVX-512 VNNI / AMX int8): signed int8 weights, per channel,
-``MatMul`` nodes only (quantizing other op types breaks the opset-23 ``Attention`` op),
-with the output heads (regression, classification, motion and plan heads) left in fp32:
-they carried most of the error when quantized. Unsigned weights miss the AMX kernel.
-Geometry (GIA, anchors) has no MatMul and stays fp32.
+Recipe: signed int8 weights, per channel, in the reduced 7-bit range, ``MatMul`` nodes
+only (quantizing other op types breaks the opset-23 ``Attention`` op), with the output
+heads (regression, classification, motion and plan heads) left in fp32: they carried most
+of the error when quantized. Unsigned weights miss the AMX kernel. The reduced range is for
+CPUs without VNNI (AVX2, AVX-512F): their kernels sum u8 x s8 products pairwise into
+saturating int16 (``vpmaddubsw``), which full-range weights overflow; on an AVX2-only AMD
+EPYC the paper model's baseline-head features came out at cosine 0.988 to fp32 with full
+range and 0.9999 with the reduced one. VNNI / AMX kernels accumulate in int32 either way,
+so one graph serves every x86 CPU. Geometry (GIA, anchors) has no MatMul and stays fp32.
 """
 from __future__ import annotations
 
@@ -42,7 +46,7 @@ def quantize_stages(folder: Path, fp32_entries: dict, log: Callable[[str], None]
         keep = head_matmuls(onnx.load(str(src)))
         with quiet_logs(""):
             quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul"], per_channel=True,
-                             weight_type=QuantType.QInt8, nodes_to_exclude=keep)
-        log(f"[{stage}] int8: MatMul weights quantized per channel, {len(keep)} head MatMuls kept fp32")
+                             reduce_range=True, weight_type=QuantType.QInt8, nodes_to_exclude=keep)
+        log(f"[{stage}] int8: MatMul weights quantized per channel (7-bit range), {len(keep)} head MatMuls kept fp32")
         out[stage] = dst.name
     return out
