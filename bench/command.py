@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         report = run_fuzz(args.fuzz, args.seed, args.artifacts, args.out)
         print(json.dumps(report, indent=1, default=str))
         return 0 if report.get("crashes", 0) == 0 else 1
-    from sparseworld.bench.machine import machine_info, matmul_peaks
+    from sparseworld.bench.machine import bf16_hardware, machine_info, matmul_peaks
     from sparseworld.bench.report import write_report
     from sparseworld.models.cost import stage_flops
     from sparseworld.runtime.manifest import load_manifest
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
         report["dense_flops_per_step"] = dense_flops(cfg)
     fast_cfg = manifest.fast_config
     report["fast_path_flops"] = stage_flops(fast_cfg) if fast_cfg else None
-    report["roofline"] = roofline(results, flops, report["fast_path_flops"], peaks)
+    report["roofline"] = roofline(results, flops, report["fast_path_flops"], peaks, bf16_hardware(machine["flags"]))
     report["targets"] = targets(report)
     (args.out / "bench.json").write_text(json.dumps(report, indent=1))
     md = write_report(report, args.out)
@@ -154,9 +154,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def roofline(results: dict, flops: dict, fast_flops: dict | None, peaks: dict) -> dict:
+def roofline(results: dict, flops: dict, fast_flops: dict | None, peaks: dict, bf16: bool = True) -> dict:
     """Achieved GFLOP/s of the dreamer and FMP calls per backend, and % of the matching peak
-    (the fast path's calls are counted with the FLOPs of its K-slot graphs)."""
+    (the fast path's calls are counted with the FLOPs of its K-slot graphs). ``bf16``: the CPU
+    has bf16 matrix hardware; without it the bf16 probe measures an emulation, no peak, and
+    the bf16 path gets no percentage."""
     out = {}
     peak_of = {"pytorch-eager": "torch_fp32", "pytorch-compile-bf16": "torch_bf16", "runtime-fp32": "ort_fp32",
                "runtime-fp32-arena": "ort_fp32", "runtime-fast": "ort_int8"}
@@ -165,10 +167,12 @@ def roofline(results: dict, flops: dict, fast_flops: dict | None, peaks: dict) -
             continue
         row = {}
         table = fast_flops if backend == "runtime-fast" and fast_flops else flops
+        peak = peak_of[backend]
+        has_peak = bf16 or peak != "torch_bf16"
         for stage, key in (("dreamer_step", "dreamer_call"), ("future_planner", "fmp_call")):
             gflops = table[stage] / (r["latency_ms"][key]["p50"] / 1e3) / 1e9
-            row[stage] = {"gflops": gflops, "peak": peak_of[backend],
-                          "percent_of_peak": 100 * gflops / peaks[peak_of[backend]]}
+            row[stage] = {"gflops": gflops, "peak": peak if has_peak else f"{peak} (emulated, no bf16 hardware)",
+                          "percent_of_peak": 100 * gflops / peaks[peak] if has_peak else None}
         out[backend] = row
     return out
 

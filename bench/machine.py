@@ -35,6 +35,12 @@ def machine_info() -> dict:
             "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_CORETYPE") if k in os.environ}}
 
 
+def bf16_hardware(flags: list[str]) -> bool:
+    """Whether the CPU multiplies bf16 matrices in hardware (AMX or AVX-512 BF16); without
+    it PyTorch's bf16 runs emulated, far below its fp32."""
+    return bool({"amx_bf16", "avx512_bf16"} & set(flags))
+
+
 def _best_rate(fn, flops: float, repeats: int = 20) -> float:
     fn()  # warm-up
     best = min(call_seconds(fn) for _ in range(repeats))
@@ -44,15 +50,17 @@ def _best_rate(fn, flops: float, repeats: int = 20) -> float:
 def matmul_peaks(threads: int, n: int = 1024) -> dict[str, float]:
     """GFLOP/s of an n x n x n matrix product with the kernels each path uses: onnxruntime fp32
     MatMul, onnxruntime int8 (the graph ``quantize_dynamic`` makes of a MatMul with a constant
-    weight, as the runtime's int8 graphs), and torch fp32 / bf16 (bf16 uses AMX where present)."""
+    weight, with the options of the runtime's int8 graphs), and torch fp32 / bf16 (bf16 uses AMX
+    where present; see :func:`bf16_hardware`)."""
     import tempfile
     from pathlib import Path
 
     import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization import quantize_dynamic
 
+    from sparseworld.export.quantize import QUANTIZE_OPTIONS
     from sparseworld.runtime.sessions import session_options
 
     flops = 2.0 * n ** 3
@@ -66,8 +74,7 @@ def matmul_peaks(threads: int, n: int = 1024) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         fp32, int8 = Path(tmp) / "mm.onnx", Path(tmp) / "mm.int8.onnx"
         onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(fp32))
-        quantize_dynamic(str(fp32), str(int8), op_types_to_quantize=["MatMul"], per_channel=True,
-                         weight_type=QuantType.QInt8)
+        quantize_dynamic(str(fp32), str(int8), **QUANTIZE_OPTIONS)
         for name, path in (("ort_fp32", fp32), ("ort_int8", int8)):
             sess = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
             out[name] = _best_rate(lambda: sess.run(None, {"a": a}), flops)

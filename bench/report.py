@@ -73,14 +73,32 @@ def write_report(report: dict, out: Path) -> Path:
     rows = [[t["target"], f"{t['measured']:.3g} {t['unit']}", "pass" if t["passed"] else "FAIL"]
             for t in report["targets"]]
     lines += [_md_table(["target", "measured", ""], rows), ""]
-    lines += ["Where PyTorch is ahead: with bf16 AMX kernels torch.compile can beat onnxruntime's fp32 path, "
-              "which has no AMX bf16 kernels; the runtime buys no torch on the target, less memory, no compile "
-              "step and no compiler.", ""]
+    lines += [_pytorch_note(report), ""]
     path = out / "bench.md"
     path.write_text("\n".join(lines))
     print(format_table(["target", "measured", ""], [[t["target"], f"{t['measured']:.3g} {t['unit']}",
                                                      "pass" if t["passed"] else "FAIL"] for t in report["targets"]]))
     return path
+
+
+def _pytorch_note(report: dict) -> str:
+    """Where PyTorch's own best CPU path stands against the runtime, from this run's figures."""
+    res, flags = report["results"], report["machine"]["flags"]
+    igt = {b: r["latency_ms"]["IGT"]["p50"] for b, r in res.items() if "error" not in r}
+    if "pytorch-compile-bf16" not in igt or "runtime-fp32" not in igt:
+        return ""
+    compiled, fp32 = igt["pytorch-compile-bf16"], igt["runtime-fp32"]
+    hardware = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
+    if compiled < fp32:
+        text = (f"Where PyTorch is ahead: torch.compile + bf16 autocast generates {fp32 / compiled:.1f}x faster than "
+                f"the fp32 runtime ({', '.join(hardware) or 'bf16'} kernels; onnxruntime has no bf16 matrix "
+                "kernels on CPU).")
+    else:
+        text = (f"torch.compile + bf16 autocast generates {compiled / fp32:.1f}x slower than the fp32 runtime: "
+                + ("this CPU has no bf16 matrix hardware (no AMX or AVX-512 BF16), so bf16 runs emulated; on "
+                   "CPUs with AMX it is PyTorch's fastest CPU path." if not hardware else
+                   f"even with {', '.join(hardware)}."))
+    return text + (" The runtime buys no torch on the target, less memory, no compile step and no compiler.")
 
 
 def _sweep_plot(sweeps: dict, out: Path) -> str:

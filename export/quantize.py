@@ -20,6 +20,9 @@ from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from .onnx_export import quiet_logs
 
+# the quantize_dynamic options of every int8 graph (the benchmarks' int8 peak probe uses them too)
+QUANTIZE_OPTIONS = {"op_types_to_quantize": ["MatMul"], "per_channel": True, "reduce_range": True,
+                    "weight_type": QuantType.QInt8}
 HEAVY_STAGES = ("baseline_head", "dreamer_step", "future_planner", "motion_refiner")
 # module scopes whose MatMuls stay fp32
 FP32_SCOPES = ("dreamer.agent_reg", "dreamer.map_reg", "dreamer.agent_cls", "dreamer.map_cls", "motion", "plan")
@@ -45,8 +48,7 @@ def quantize_stages(folder: Path, fp32_entries: dict, log: Callable[[str], None]
         dst = src.with_name(src.name.replace(".onnx", ".int8.onnx"))
         keep = head_matmuls(onnx.load(str(src)))
         with quiet_logs(""):
-            quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul"], per_channel=True,
-                             reduce_range=True, weight_type=QuantType.QInt8, nodes_to_exclude=keep)
+            quantize_dynamic(str(src), str(dst), nodes_to_exclude=keep, **QUANTIZE_OPTIONS)
         log(f"[{stage}] int8: MatMul weights quantized per channel (7-bit range), {len(keep)} head MatMuls kept fp32")
         out[stage] = dst.name
     return out

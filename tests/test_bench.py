@@ -56,6 +56,30 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     assert "| method | representation | IM (MB) | IPT (ms) | IGT (ms) |" in md and "## Targets" in md
 
 
+def test_roofline_and_pytorch_note_follow_the_cpu():
+    """Without bf16 hardware the bf16 probe is an emulation: no percentage of it; the note on
+    PyTorch's best path says what this run measured, either way round."""
+    from sparseworld.bench.command import roofline
+    from sparseworld.bench.machine import bf16_hardware
+    from sparseworld.bench.report import _pytorch_note
+
+    lat = {"dreamer_call": {"p50": 100.0}, "fmp_call": {"p50": 50.0}}
+    results = {"pytorch-compile-bf16": {"latency_ms": {**lat, "IGT": {"p50": 600.0}}},
+               "runtime-fp32": {"latency_ms": {**lat, "IGT": {"p50": 300.0}}}}
+    flops = {"dreamer_step": 1e10, "future_planner": 5e9}
+    peaks = {"torch_bf16": 1.0, "ort_fp32": 200.0}
+    assert not bf16_hardware(["avx2"]) and bf16_hardware(["avx2", "amx_bf16"])
+    row = roofline(results, flops, None, peaks, bf16=False)
+    assert row["pytorch-compile-bf16"]["dreamer_step"]["percent_of_peak"] is None
+    assert row["runtime-fp32"]["dreamer_step"]["percent_of_peak"] == pytest.approx(50.0)  # 100 of 200 GFLOP/s
+    assert roofline(results, flops, None, peaks)["pytorch-compile-bf16"]["dreamer_step"]["percent_of_peak"] > 100
+    slow = _pytorch_note({"results": results, "machine": {"flags": ["avx2"]}})
+    assert "2.0x slower" in slow and "no bf16 matrix hardware" in slow
+    results["pytorch-compile-bf16"]["latency_ms"]["IGT"]["p50"] = 150.0
+    fast = _pytorch_note({"results": results, "machine": {"flags": ["amx_bf16"]}})
+    assert fast.startswith("Where PyTorch is ahead") and "2.0x faster" in fast and "amx_bf16" in fast
+
+
 def test_the_attention_probe_times_kernels_that_agree_with_numpy():
     from sparseworld.bench.attention import probe
     from sparseworld.models.layers import QUERY_BLOCK
