@@ -13,7 +13,9 @@ along its motion). For each candidate:
   (higher-SCL) of the two, with its adjustment vectors.
 
 Rule: the collision-free candidate with the lowest SCL; ties go to ``refined``, then
-``base``, then ``future``. If every candidate collides, the lowest-SCL candidate is taken
+``base``, then ``future``, and SCLs within ``SCL_TIE`` of the lowest are ties (``base``
+and ``future`` share their first waypoint, so where only that step needs adjusting their
+SCLs are equal but for float rounding, which would otherwise decide). If every candidate collides, the lowest-SCL candidate is taken
 the same way and ``all_collide`` says so. The selected plan plus its adjustment vectors
 is the adjusted plan.
 """
@@ -29,6 +31,7 @@ from .safety import (THETA, BoxPool, EgoObjects, Obstacles, collisions, ego_boxe
 CANDIDATES = ("base", "future", "refined")
 TIE_ORDER = ("refined", "base", "future")
 MIN_OBSTACLE_SCORE = 0.3
+SCL_TIE = 1e-6  # m
 
 
 @dataclass
@@ -89,7 +92,8 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
         reports[name] = CandidateReport(name, trajs[i], bool(steps[i].any()), steps[i], scl(worst), worst)
     free = [n for n in TIE_ORDER if not reports[n].collides]
     eligible = free or list(TIE_ORDER)
-    selected = min(eligible, key=lambda n: (reports[n].scl, TIE_ORDER.index(n)))
+    lowest = min(reports[n].scl for n in eligible)
+    selected = next(n for n in TIE_ORDER if n in eligible and reports[n].scl <= lowest + SCL_TIE)
     adjusted = reports[selected].trajectory + reports[selected].sav
     if reports[selected].sav.any():
         adjusted_ego = ego_boxes(adjusted, ego_size, center_offset)

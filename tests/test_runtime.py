@@ -16,7 +16,7 @@ from sparseworld.runtime.geometry import to_local
 from sparseworld.runtime.imq import InstanceMemoryQueue
 from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.safety import THETA, ego_boxes, sav_vectors, box_object, signed_distance
-from sparseworld.runtime.selection import select_trajectory
+from sparseworld.runtime.selection import SCL_TIE, select_trajectory
 
 CFG = get_config("tiny")
 A, M, N, D = CFG.num_agents, CFG.num_map, CFG.num_instances, CFG.embed_dims
@@ -113,6 +113,20 @@ def test_ats_all_clear_picks_refined():
     sel = select_trajectory({"base": traj, "future": traj * 0.9, "refined": traj * 1.1}, forecasts, (4.08, 1.85), 0.0)
     assert sel.selected == "refined" and all(c.scl == 0.0 for c in sel.candidates.values())
     np.testing.assert_array_equal(sel.adjusted, sel.candidates["refined"].trajectory)
+
+
+def test_ats_breaks_scl_ties_by_rule_not_by_rounding():
+    """base and future pass a car equally close but for 1 nm: the tie goes to base (the rule),
+    not to whichever rounding made smaller; a real difference still decides."""
+    close = _straight(4.0) + [0.0, 1.2]  # within theta of a car 1 m right of the centre line
+    forecasts = [_parked(6.0, -1.0), _parked(6.0, -1.0)]
+    into = _straight(4.0) + [0.0, -1.0]  # refined drives into it
+    sel = select_trajectory({"base": close, "future": close + [0.0, 1e-9], "refined": into}, forecasts, (4.08, 1.85), 0.0)
+    c = sel.candidates
+    assert c["refined"].collides and 0 < c["future"].scl < c["base"].scl < c["future"].scl + SCL_TIE
+    assert sel.selected == "base"
+    sel = select_trajectory({"base": close, "future": close + [0.0, 0.05], "refined": into}, forecasts, (4.08, 1.85), 0.0)
+    assert sel.selected == "future"  # 5 cm further away is a real difference
 
 
 def test_adjustment_moves_the_ego_at_least_theta_from_the_box():
