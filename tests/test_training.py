@@ -237,10 +237,10 @@ def test_warm_start_makes_the_refiners_equal_the_baseline_heads():
     mi = example_inputs("motion_refiner", cfg, seed=1)
     pi = example_inputs("planning_refiner", cfg, seed=2)
     with torch.no_grad():
-        before = stages["motion_refiner"](**mi)[0]
+        before = stages["motion_refiner"](**mi)[1]  # mode scores (untrained trajectories are the anchors)
         want_motion = base.motion(mi["agent_feature"], mi["agent_anchor"])
         want_plan = base.plan(pi["ego_feature"], pi["ego_status"], pi["command"])
-        assert not torch.allclose(before, want_motion[0], atol=1e-3)  # not equal by construction
+        assert not torch.allclose(before, want_motion[1], atol=1e-3)  # not equal by construction
         warm_start(stages, 3)
         for got, want in zip(stages["motion_refiner"](**mi), want_motion):
             torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
