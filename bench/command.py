@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
         report["dense_flops_per_step"] = dense_flops(cfg)
     fast_cfg = manifest.fast_config
     report["fast_path_flops"] = stage_flops(fast_cfg) if fast_cfg else None
-    report["roofline"] = roofline(results, flops, report["fast_path_flops"], peaks, bf16_hardware(machine["flags"]))
+    report["roofline"] = roofline(results, flops, report["fast_path_flops"], peaks, bool(bf16_hardware(machine["flags"])))
     report["targets"] = targets(report)
     (args.out / "bench.json").write_text(json.dumps(report, indent=1))
     md = write_report(report, args.out)

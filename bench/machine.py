@@ -35,10 +35,13 @@ def machine_info() -> dict:
             "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_CORETYPE") if k in os.environ}}
 
 
-def bf16_hardware(flags: list[str]) -> bool:
-    """Whether the CPU multiplies bf16 matrices in hardware (AMX or AVX-512 BF16); without
-    it PyTorch's bf16 runs emulated, far below its fp32."""
-    return bool({"amx_bf16", "avx512_bf16"} & set(flags))
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # CPU flags of bf16 matrix hardware
+
+
+def bf16_hardware(flags: list[str]) -> list[str]:
+    """The CPU's bf16 matrix hardware among its ``flags`` (AMX, AVX-512 BF16; empty: none, and
+    PyTorch's bf16 runs emulated, far below its fp32)."""
+    return [f for f in BF16_FLAGS if f in flags]
 
 
 def _best_rate(fn, flops: float, repeats: int = 20) -> float:

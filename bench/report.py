@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from sparseworld.bench.machine import bf16_hardware
 from sparseworld.tables import format_table
 
 _REPRESENTATION = {"dense-runtime": "dense occupancy 200x200x16"}
@@ -88,7 +89,7 @@ def _pytorch_note(report: dict) -> str:
     if "pytorch-compile-bf16" not in igt or "runtime-fp32" not in igt:
         return ""
     compiled, fp32 = igt["pytorch-compile-bf16"], igt["runtime-fp32"]
-    hardware = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
+    hardware = bf16_hardware(flags)
     if compiled < fp32:
         text = (f"Where PyTorch is ahead: torch.compile + bf16 autocast generates {fp32 / compiled:.1f}x faster than "
                 f"the fp32 runtime ({', '.join(hardware) or 'bf16'} kernels; onnxruntime has no bf16 matrix "

@@ -15,7 +15,8 @@ along its motion). For each candidate:
 Rule: the collision-free candidate with the lowest SCL; ties go to ``refined``, then
 ``base``, then ``future``, and SCLs within ``SCL_TIE`` of the lowest are ties (``base``
 and ``future`` share their first waypoint, so where only that step needs adjusting their
-SCLs are equal but for float rounding, which would otherwise decide). If every candidate collides, the lowest-SCL candidate is taken
+SCLs are equal but for float rounding, which would otherwise decide). If every candidate
+collides, the lowest-SCL candidate is taken
 the same way and ``all_collide`` says so. The selected plan plus its adjustment vectors
 is the adjusted plan.
 """

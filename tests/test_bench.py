@@ -68,7 +68,7 @@ def test_roofline_and_pytorch_note_follow_the_cpu():
                "runtime-fp32": {"latency_ms": {**lat, "IGT": {"p50": 300.0}}}}
     flops = {"dreamer_step": 1e10, "future_planner": 5e9}
     peaks = {"torch_bf16": 1.0, "ort_fp32": 200.0}
-    assert not bf16_hardware(["avx2"]) and bf16_hardware(["avx2", "amx_bf16"])
+    assert not bf16_hardware(["avx2"]) and bf16_hardware(["avx2", "amx_bf16"]) == ["amx_bf16"]
     row = roofline(results, flops, None, peaks, bf16=False)
     assert row["pytorch-compile-bf16"]["dreamer_step"]["percent_of_peak"] is None
     assert row["runtime-fp32"]["dreamer_step"]["percent_of_peak"] == pytest.approx(50.0)  # 100 of 200 GFLOP/s
