@@ -6,10 +6,12 @@ boxes that are tall prisms, so that penetration is always resolved in the ground
 SAV of one ego trajectory (``tau [P, 2]`` of the ego reference point) against agent
 boxes ``[P, K, 5]``: at step t the ego box sits at ``tau_t`` plus ``center_offset`` along
 its heading ``psi_t`` (:func:`trajectory_headings`). For every agent box, ``d_k`` is the
-signed distance (fcl distance when disjoint; minus the penetration depth from fcl's
-signed-distance query when overlapping) and ``n_k`` the unit vector pushing the ego away
-(disjoint: from the agent's nearest point to the ego's; overlapping: along the minimum
-translation). Then ``v_t = sum_{k: d_k < theta} (theta - d_k) n_k`` — the first-order
+signed distance (fcl distance when disjoint; minus the penetration depth of fcl's
+collision query with contacts when overlapping, which for two boxes is the exact minimum
+translation) and ``n_k`` the unit vector pushing the ego away (disjoint: from the agent's
+nearest point to the ego's; overlapping: against the contact normal). fcl's signed-distance
+query is not used for overlaps: its EPA witness points vary with the process's heap state
+(by ~1e-13 m where faces are parallel), which made identical runtimes differ bitwise. Then ``v_t = sum_{k: d_k < theta} (theta - d_k) n_k`` — the first-order
 minimum perturbation that puts the ego at least theta from every agent — and
 ``SCL = sum_t ||v_t|| / #{t : v_t != 0}`` (0 when no step needs adjusting). The PyTorch
 twin used in training (``models/training/scl.py``) implements the same definition.
@@ -91,7 +93,8 @@ def _make(pool: BoxPool | None):
     return pool.get if pool is not None else box_object
 
 
-_DISTANCE = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
+_DISTANCE = fcl.DistanceRequest(enable_nearest_points=True)
+_CONTACT = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
 
 
 def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> tuple[float, np.ndarray]:
@@ -100,10 +103,15 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> tup
     Boxes that just touch have no nearest-point direction: the push then runs from the
     agent's centre to the ego's.
     """
-    res = fcl.DistanceResult()
-    d = float(fcl.distance(ego, agent, _DISTANCE, res))
-    (ex, ey, _), (ax, ay, _) = res.nearest_points  # scalar math: a dozen of these per frame
-    px, py = (ex - ax, ey - ay) if d >= 0 else (ax - ex, ay - ey)
+    contact = fcl.CollisionResult()
+    if fcl.collide(ego, agent, _CONTACT, contact):
+        c = contact.contacts[0]  # normal: from the ego towards the agent
+        d, (px, py, _) = -float(c.penetration_depth), -c.normal
+    else:
+        res = fcl.DistanceResult()
+        d = float(fcl.distance(ego, agent, _DISTANCE, res))
+        (ex, ey, _), (ax, ay, _) = res.nearest_points  # scalar math: a dozen of these per frame
+        px, py = ex - ax, ey - ay
     if math.hypot(px, py) < 1e-9:
         (ex, ey, _), (ax, ay, _) = ego.getTranslation(), agent.getTranslation()
         px, py = ex - ax, ey - ay

@@ -331,8 +331,6 @@ def test_concurrent_calls_on_one_runtime_fail_clearly_and_corrupt_nothing(tiny_a
     assert got == expected
 
 
-@pytest.mark.xfail(strict=False, reason="seen to differ on one frame in 2 of 3 fresh-clone CI runs since the "
-                   "zero-init heads (random-init tiny model), never locally; not yet diagnosed, see the issue notes")
 def test_independent_runtimes_in_one_process_match_one_alone(tiny_artifacts, frames):
     alone = _run(_runtime(tiny_artifacts[0]), frames[:5])
     runtimes = [_runtime(tiny_artifacts[0]) for _ in range(3)]

@@ -325,6 +325,27 @@ def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
     assert kept > 500 and dropped > 500  # both sides were exercised
 
 
+def test_signed_distance_of_overlapping_boxes_does_not_depend_on_the_heap():
+    """An ego box overlapping an agent box along parallel faces (a pair from a tiny-model run):
+    fcl's signed-distance query gave witness points that differed by ~4e-13 m depending on
+    the heap state (9 calls in 10 under this churn), so identical runtimes in one process
+    disagreed bitwise. The same (d, n) every time, and the exact overlap along x."""
+    ego = np.array([22.39, 0.0, 0.0, 4.079999923706055, 1.7300000190734863])
+    agent = np.array([24.694271087646484, -0.012941360473632812, 1.9728154063877843, 0.7374166122046251,
+                      1.9085005840468838])
+    rng = np.random.default_rng(0)
+    junk, seen = [], set()
+    for _ in range(1000):
+        junk.append(bytearray(int(rng.integers(1, 5000))))
+        if len(junk) > 200:
+            junk.pop(int(rng.integers(len(junk))))
+        d, n = signed_distance(box_object(ego), box_object(agent))
+        seen.add((d, *n.tolist()))
+    assert len(seen) == 1, seen
+    (d, nx, ny), = seen
+    assert d == pytest.approx(-0.7581666798968634, abs=1e-12) and (nx, ny) == (-1.0, 0.0)
+
+
 @pytest.mark.parametrize("pushes", [1, CFG.cache_frames, CFG.cache_frames + 3])
 def test_rollout_cache_hands_out_the_last_frames_oldest_first_without_a_copy(pushes):
     """Views of one contiguous slice, oldest first, empty entries in front (masked, zero time and
