@@ -10,8 +10,10 @@ import numpy as np
 
 from .spec import AGENT_ANCHOR_FIELDS
 
-_X, _Y, _SIN, _COS = (AGENT_ANCHOR_FIELDS.index(k) for k in ("x", "y", "sin_yaw", "cos_yaw"))
-_VX, _VY = AGENT_ANCHOR_FIELDS.index("vx"), AGENT_ANCHOR_FIELDS.index("vy")
+_X, _SIN, _VX = (AGENT_ANCHOR_FIELDS.index(k) for k in ("x", "sin_yaw", "vx"))
+assert AGENT_ANCHOR_FIELDS[_X + 1] == "y" and AGENT_ANCHOR_FIELDS[_SIN + 1] == "cos_yaw" \
+    and AGENT_ANCHOR_FIELDS[_VX + 1] == "vy"  # each pair is a contiguous slice
+_XY, _SIN_COS, _VXY = slice(_X, _X + 2), slice(_SIN, _SIN + 2), slice(_VX, _VX + 2)
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
@@ -31,10 +33,23 @@ def to_local(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return (np.asarray(points, dtype=np.float64) - pose[:2]) @ rotation(pose[2])
 
 
-def to_parent(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Points ``[..., 2]`` of the frame of ``pose`` expressed in its parent frame."""
+def to_parent(points: np.ndarray, pose: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Points ``[..., 2]`` of the frame of ``pose`` expressed in its parent frame (into ``out``, a
+    float64 array of their shape other than ``points``, if given)."""
     pose = np.asarray(pose, dtype=np.float64)
-    return np.asarray(points, dtype=np.float64) @ rotation(pose[2]).T + pose[:2]
+    rot_t = rotation(pose[2]).T
+    if out is None:
+        return np.asarray(points, dtype=np.float64) @ rot_t + pose[:2]
+    np.matmul(points, rot_t, out=out)
+    _translate(out, pose)
+    return out
+
+
+def _translate(points: np.ndarray, pose: np.ndarray) -> None:
+    """``points [..., 2] += pose[:2]`` in place, without a temporary (a broadcast in-place add
+    copies its operand: numpy cannot prove the overlap harmless)."""
+    points[..., 0] += pose[0]
+    points[..., 1] += pose[1]
 
 
 def rotate(vectors: np.ndarray, yaw: float) -> np.ndarray:
@@ -48,26 +63,29 @@ def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.concatenate([to_local(b[:2], a), [float(wrap_angle(b[2] - a[2]))]])
 
 
-def transform_anchors(anchors: np.ndarray, pose: np.ndarray) -> np.ndarray:
+def transform_anchors(anchors: np.ndarray, pose: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Agent anchors ``[..., 11]`` of the frame of ``pose`` expressed in its parent frame.
 
     Centres are moved and rotated, (sin, cos) of the yaw and the velocity rotated; sizes
-    and heights are unchanged. Use ``invert_pose`` for the opposite direction.
+    and heights are unchanged. ``out``: a float64 array of the anchors' shape, other than
+    ``anchors``, to write into (the frame loop's buffers). Use ``invert_pose`` for the opposite
+    direction.
     """
-    out = np.array(anchors, dtype=np.float64)
-    out[..., [_X, _Y]] = to_parent(out[..., [_X, _Y]], pose)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    sin, cos = out[..., _SIN].copy(), out[..., _COS].copy()
-    out[..., _SIN] = s * cos + c * sin  # sin(yaw + dyaw)
-    out[..., _COS] = c * cos - s * sin  # cos(yaw + dyaw)
-    out[..., [_VX, _VY]] = rotate(out[..., [_VX, _VY]], pose[2])
+    src = np.asarray(anchors, dtype=np.float64)
+    out = np.empty_like(src) if out is None else out
+    out[...] = src  # sizes, heights, vz
+    pose = np.asarray(pose, dtype=np.float64)
+    rot = rotation(pose[2])
+    np.matmul(src[..., _XY], rot.T, out=out[..., _XY])
+    _translate(out[..., _XY], pose)
+    np.matmul(src[..., _SIN_COS], rot, out=out[..., _SIN_COS])  # (sin, cos)(yaw + dyaw)
+    np.matmul(src[..., _VXY], rot.T, out=out[..., _VXY])
     return out
 
 
 def invert_pose(pose: np.ndarray) -> np.ndarray:
     """The pose of the parent frame expressed in the frame of ``pose``."""
     return relative_pose(pose, np.zeros(3))
-
 
 
 def compose_pose(pose: np.ndarray, rel: np.ndarray) -> np.ndarray:

@@ -1,8 +1,8 @@
 """The Instance Memory Queue and the rollout cache: preallocated rings of the last m frames.
 
 :class:`InstanceMemoryQueue` holds recorded frames: instance features ``[N, D]`` (agents,
-map, ego), agent anchors and map polylines in that frame's own ego frame (float64), the
-token mask, agent track ids, the frame's ego pose (float64, map frame) and its time.
+map, ego), agent anchors and map element centroids in that frame's own ego frame (float64),
+the token mask, agent track ids, the frame's ego pose (float64, map frame) and its time.
 :meth:`InstanceMemoryQueue.feeds` turns it into the ``past_*`` inputs of a stage for a given
 current frame, oldest first:
 
@@ -14,6 +14,9 @@ current frame, oldest first:
 :class:`RolloutCache` holds the predicted frames of one rollout, slot-aligned with the
 frame the rollout started from (so its association is the identity); its features and
 masks are handed to the stages as views, without a copy.
+
+Both work in buffers allocated once: a warm frame's re-association and carrying allocate
+only small index arrays.
 """
 from __future__ import annotations
 
@@ -42,7 +45,7 @@ class InstanceMemoryQueue:
         self.cfg = cfg
         self.feature = np.zeros((m, n, d), np.float32)
         self.agent_anchor = np.zeros((m, a, AGENT_ANCHOR_DIM))
-        self.map_points = np.zeros((m, cfg.num_map, cfg.map_points, 2))
+        self.map_centroid = np.zeros((m, cfg.num_map, 2))
         self.mask = np.zeros((m, n), bool)
         self.track_id = np.full((m, a), -1, np.int64)
         self.pose = np.zeros((m, 3))
@@ -53,6 +56,10 @@ class InstanceMemoryQueue:
         self.past_feature = np.zeros((1, m, n, d), np.float32)
         self.past_mask = np.zeros((1, m, n), bool)
         self.past = {"past_feature": self.past_feature, "past_mask": self.past_mask, **_past_buffers(cfg)}
+        # float64 work space of the re-association and carrying
+        self._gathered, self._carried = np.zeros((a, AGENT_ANCHOR_DIM)), np.zeros((a, AGENT_ANCHOR_DIM))
+        self._centroids = np.zeros((2, cfg.num_map, 2))  # current, cached (carried over)
+        self._gaps = np.zeros((4, cfg.num_map, cfg.num_map))  # centroid dx, dy, distance, its transpose
 
     @property
     def capacity(self) -> int:
@@ -64,11 +71,12 @@ class InstanceMemoryQueue:
 
     def push(self, feature: np.ndarray, agent_anchor: np.ndarray, map_points: np.ndarray, mask: np.ndarray,
              track_id: np.ndarray, pose: np.ndarray, time: float) -> None:
-        """Store one frame (anchors and polylines in that frame's own ego frame)."""
+        """Store one frame (anchors and polylines ``[M, Q, 2]`` in that frame's own ego frame; of
+        the polylines only their centroids are kept)."""
         i = self.count % self.capacity
         self.feature[i] = feature
         self.agent_anchor[i] = agent_anchor
-        self.map_points[i] = map_points
+        np.mean(map_points, axis=1, dtype=np.float64, out=self.map_centroid[i])
         self.mask[i] = mask
         self.track_id[i] = track_id
         self.pose[i] = pose
@@ -81,11 +89,10 @@ class InstanceMemoryQueue:
         stored = [(self.count - k + j) % m for j in range(k)]
         return [None] * (m - k) + stored
 
-    def _slot_index(self, i: int, track_id, map_points, map_mask, rel):
+    def _slot_index(self, i: int, track_id, map_mask, rel):
         """For each current slot: the cached slot of entry i (``rel``: its pose in the current
-        frame) and whether one was found."""
+        frame) and whether one was found (the current map centroids: ``self._centroids[0]``)."""
         a, m, n = self.cfg.num_agents, self.cfg.num_map, self.cfg.num_instances
-        carried_map = to_parent(self.map_points[i], rel)  # [M, Q, 2]
         idx = np.arange(n)
         found = np.ones(n, bool)
         # agents: the cached slot with the same track id (false positives, id -1, never match)
@@ -95,14 +102,20 @@ class InstanceMemoryQueue:
         cand = order[pos]
         found[:a] = (cached[cand] == track_id) & (track_id >= 0)
         idx[:a] = np.where(found[:a], cand, 0)
-        # map: mutual nearest centroids within the radius
-        cur = map_points.mean(axis=1)  # [M, 2]
-        old = carried_map.mean(axis=1)
-        dist = np.linalg.norm(cur[:, None] - old[None], axis=-1)  # [M, M]
+        # map: mutual nearest centroids within the radius (the carried centroid is the centroid
+        # of the carried polyline: the transform is affine)
+        cur, old = self._centroids
+        to_parent(self.map_centroid[i], rel, out=old)
+        dx, dy, dist, dist_t = self._gaps
+        for axis, gap in ((0, dx), (1, dy)):  # broadcast by assignment: a broadcasting ufunc buffers
+            gap[...], dist_t[...] = cur[:, None, axis], old[None, :, axis]
+            gap -= dist_t
+        np.hypot(dx, dy, out=dist)  # [M, M]
         dist[~map_mask] = np.inf
         dist[:, ~self.mask[i, a:a + m]] = np.inf
         near = dist.argmin(axis=1)
-        mutual = dist.argmin(axis=0)[near] == np.arange(m)
+        np.copyto(dist_t, dist.T)  # argmin over a row, not a column: a column's would copy dist
+        mutual = dist_t.argmin(axis=1)[near] == np.arange(m)
         found[a:a + m] = mutual & (dist[np.arange(m), near] <= MAP_MATCH_RADIUS)
         idx[a:a + m] = np.where(found[a:a + m], a + near, a)
         return idx, found
@@ -117,20 +130,22 @@ class InstanceMemoryQueue:
         a = self.cfg.num_agents
         past = self.past
         self.aligned = []
+        np.mean(map_points, axis=1, dtype=np.float64, out=self._centroids[0])
         for j, i in enumerate(self.order()):
             if i is None:
                 for buf in past.values():
                     buf[0, j] = 0
                 continue
             rel = relative_pose(pose, self.pose[i])  # cached frame in the current one
-            idx, found = self._slot_index(i, track_id, map_points, map_mask, rel)
+            idx, found = self._slot_index(i, track_id, map_mask, rel)
             keep = found & self.mask[i, idx]
             feature = self.past_feature[0, j]
             np.take(self.feature[i], idx, axis=0, out=feature, mode="clip")  # valid indices; "raise" buffers out
             feature[~keep] = 0.0
             self.aligned.append((j, i, idx))
             self.past_mask[0, j] = keep
-            carried = transform_anchors(self.agent_anchor[i, idx[:a]], rel)
+            np.take(self.agent_anchor[i], idx[:a], axis=0, out=self._gathered, mode="clip")
+            carried = transform_anchors(self._gathered, rel, out=self._carried)
             carried[~keep[:a]] = 0.0
             past["past_agent_anchor"][0, j] = carried
             past["past_time"][0, j] = time - self.time[i]
@@ -159,6 +174,7 @@ class RolloutCache:
         self.present = np.zeros(m, bool)  # the entry holds a frame
         self.count = 0
         self.past = _past_buffers(cfg)
+        self._carried = np.zeros((a, AGENT_ANCHOR_DIM))
 
     @property
     def capacity(self) -> int:
@@ -184,7 +200,8 @@ class RolloutCache:
         self.present[:] = False
         for j, i, idx in history.aligned:
             slots = idx[:history.cfg.num_agents]
-            self.agent_anchor[j] = history.agent_anchor[i, slots if tokens is None else slots[tokens[:a]]]
+            np.take(history.agent_anchor[i], slots if tokens is None else slots[tokens[:a]], axis=0,
+                    out=self.agent_anchor[j], mode="clip")
             self.pose[j], self.time[j], self.present[j] = history.pose[i], history.time[i], True
         self.count = m
 
@@ -193,8 +210,10 @@ class RolloutCache:
         """Store one predicted frame: features ``[N, D]``, anchors ``[A, 11]`` in its own ego frame."""
         m = self.capacity
         p = self.count % m
-        np.multiply(feature, mask[:, None], out=self.feature[0, p])
-        self.feature[0, p + m] = self.feature[0, p]
+        stored = self.feature[0, p]
+        stored[...] = feature
+        stored[~mask] = 0.0
+        self.feature[0, p + m] = stored
         self.mask[0, p] = self.mask[0, p + m] = mask
         self.agent_anchor[p], self.pose[p], self.time[p], self.present[p] = agent_anchor, pose, time, True
         self.count += 1
@@ -215,7 +234,7 @@ class RolloutCache:
             past["past_time"][0, j] = time - self.time[p]
             past["past_pose"][0, j] = rel
             if anchors:
-                carried = transform_anchors(self.agent_anchor[p], rel)
+                carried = transform_anchors(self.agent_anchor[p], rel, out=self._carried)
                 carried[~self.mask[0, p, :a]] = 0.0
                 past["past_agent_anchor"][0, j] = carried
         out = {"past_feature": self.feature[:, s:s + m], "past_mask": self.mask[:, s:s + m],

@@ -119,6 +119,8 @@ class Pipeline:
                          if t.name.startswith("future_")}
         self._forecast_agents = np.zeros((f, cfg.num_agents, AGENT_ANCHOR_DIM))
         self._forecast_map = np.zeros((f, cfg.num_map, cfg.map_points, 2))
+        self._anchor64 = np.zeros((cfg.num_agents, AGENT_ANCHOR_DIM))
+        self._map64 = np.zeros((cfg.num_map, cfg.map_points, 2))
 
     def reset(self) -> None:
         """Forget the history (a scene cut)."""
@@ -150,8 +152,7 @@ class Pipeline:
         timings: dict[str, float] = {}
         current = frame_feeds(frame, cfg)
         pose, now = frame.ego.pose, frame.timestamp
-        map_points = frame.map.points.astype(np.float64)
-        past = self.history.feeds(pose, now, frame.agents.track_id, map_points, frame.map.mask)
+        past = self.history.feeds(pose, now, frame.agents.track_id, frame.map.points, frame.map.mask)
         base = self._run("baseline_head", {**current, **past}, timings)
         token_mask, features = self._mask, _write_tokens(base, self._features)
         a = cfg.num_agents
@@ -174,7 +175,7 @@ class Pipeline:
             tokens, step_features, rollout_mask = None, features, token_mask
         agent_mask = state["agent_mask"]
         self.rollout.seed(self.history, tokens)
-        self.history.push(features, frame.agents.anchors, map_points, token_mask, frame.agents.track_id, pose, now)
+        self.history.push(features, frame.agents.anchors, frame.map.points, token_mask, frame.agents.track_id, pose, now)
         self.last_time = now
 
         action, status = base["action"], ego_status(frame)[None]
@@ -214,9 +215,11 @@ class Pipeline:
         # refiners: the predicted frames as context, carried into the current ego frame
         future_pose = np.stack(poses)  # [f, 3]
         fut_anchor, fut_map = self._forecast_agents, self._forecast_map
+        anchor64, map64 = self._anchor64, self._map64  # the stages' float32 outputs in float64
         for j, (s, p) in enumerate(zip(future, future_pose)):
-            fut_anchor[j] = transform_anchors(s["next_agent_anchor"][0], p)
-            fut_map[j] = to_parent(s["next_map_anchor"][0].reshape(m, -1, 2), p)
+            anchor64[...], map64.reshape(m, -1)[...] = s["next_agent_anchor"][0], s["next_map_anchor"][0]
+            transform_anchors(anchor64, p, out=fut_anchor[j])
+            to_parent(map64, p, out=fut_map[j])
         context["future_mask"][0] = token_mask
         context["future_agent_anchor"][0] = fut_anchor
         context["future_pose"][0] = future_pose

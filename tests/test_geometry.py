@@ -54,6 +54,23 @@ def test_to_local_and_to_parent_are_inverse():
     np.testing.assert_allclose(to_local([[12.0 + np.cos(2.5), -7.0 + np.sin(2.5)]], pose), [[1.0, 0.0]], atol=1e-12)
 
 
+def test_transforms_write_into_a_given_buffer_as_they_would_return():
+    rng = np.random.default_rng(1)
+    anchors, pts = rng.normal(size=(2, 7, 11)), rng.normal(size=(3, 5, 2)) * 10
+    pose = np.array([3.0, -2.0, 0.7])
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    buf = np.full_like(anchors[0], np.nan)
+    got = transform_anchors(anchors[0], pose, out=buf)
+    assert got is buf
+    np.testing.assert_array_equal(got, transform_anchors(anchors[0], pose))
+    x, y = anchors[0, :, 0], anchors[0, :, 1]  # closed form of the centre
+    np.testing.assert_allclose(got[:, :2], np.stack([c * x - s * y + 3.0, s * x + c * y - 2.0], -1), atol=1e-12)
+    np.testing.assert_array_equal(got[:, [2, 3, 4, 5, 10]], anchors[0][:, [2, 3, 4, 5, 10]])
+    out = np.full_like(pts, np.nan)
+    assert to_parent(pts, pose, out=out) is out
+    np.testing.assert_allclose(out, to_parent(pts, pose), atol=1e-12)
+
+
 @pytest.mark.parametrize("a", [0.0, np.pi, -np.pi, 3 * np.pi, -7.5, 100.0])
 def test_wrap_angle(a):
     w = wrap_angle(a)

@@ -87,6 +87,37 @@ def test_slots_are_re_associated_by_track_id():
     assert feeds["past_mask"][0, -1, :4].tolist() == [True, False, True, False]
 
 
+def test_map_elements_are_re_associated_by_their_carried_centroids():
+    """Cached elements are carried by the ego motion (here 2 m ahead and a quarter turn left) and
+    matched to the current element with the mutually nearest centroid within MAP_MATCH_RADIUS."""
+    from sparseworld.runtime.imq import MAP_MATCH_RADIUS
+
+    assert M >= 4
+    q = InstanceMemoryQueue(CFG)
+    line = np.linspace(-1, 1, CFG.map_points)[:, None] * [1.0, 0.0]  # a 2 m segment along x
+    cached = np.zeros((M, CFG.map_points, 2))
+    cached[:3] = line + np.array([[[10.0, 0.0]], [[30.0, 5.0]], [[10.5, 0.0]]])
+    mask = np.zeros(N, bool)
+    mask[A:A + 3] = True
+    feat = np.zeros((N, D), np.float32)
+    feat[A:A + 3, 0] = [1, 2, 3]  # tag each cached element
+    q.push(feat, np.zeros((A, 11)), cached, mask, np.full(A, -1), np.array([0.0, 0.0, 0.0]), 0.0)
+    # the same world places seen from (2, 0) facing +y: world (x, y) -> (y, 2 - x)
+    current = np.zeros((M, CFG.map_points, 2))
+    world = [np.array([10.0, 0.2]), np.array([30.0, 5.0 + 0.8 * MAP_MATCH_RADIUS]), np.array([50.0, 0.0])]
+    for slot, c in zip((3, 0, 1), world):
+        current[slot] = line[:, ::-1] + [c[1], 2.0 - c[0]]
+    current_mask = np.zeros(M, bool)
+    current_mask[[0, 1, 3]] = True
+    feeds = q.feeds(np.array([2.0, 0.0, np.pi / 2]), 0.5, np.full(A, -1), current, current_mask)
+    got = feeds["past_feature"][0, -1, A:A + M, 0]
+    kept = feeds["past_mask"][0, -1, A:A + M]
+    # slot 3 sits at the cached element 0 (element 2 is 0.5 m farther: not mutual nearest),
+    # slot 0 within the radius of element 1, slot 1 is new
+    assert kept.tolist()[:4] == [True, False, False, True] and got[[0, 3]].tolist() == [2, 1]
+    assert not kept[4:].any()
+
+
 def _straight(speed=4.0, steps=6):
     return np.stack([np.arange(1, steps + 1) * speed * 0.5, np.zeros(steps)], 1)
 
@@ -450,10 +481,12 @@ class _AllocatedOnce:
 @pytest.mark.parametrize("fast_k", [None, 300])
 def test_the_frame_loop_keeps_its_tensors_in_buffers(fast_k):
     """At the paper's capacities (900 agent + 100 map slots, 4 cached frames, 4 steps: ~20 MB of stage
-    tensors per frame) a warm frame's host work allocates under 1 MB at its peak (float64 geometry
-    temporaries of the cache re-association and GIA) and keeps none of it: stage inputs, the
-    rollout's tokens, the refiners' context and the fast path's expanded outputs live in buffers
-    allocated once. (Before the buffers: 10 MB / 20 MB peaks, 4.6 / 14 MB kept per frame.)"""
+    tensors per frame) a warm frame's host work allocates under 150 kB at its peak (slot index
+    arrays and Python objects; one [A, 11] float64 array is 79 kB) and keeps none of it: stage
+    inputs, the rollout's tokens, the refiners' context, the fast path's expanded outputs and the
+    float64 geometry of the re-association, GIA and the forecasts carried back live in buffers
+    allocated once. (Before the buffers: 10 MB / 20 MB peaks, 4.6 / 14 MB kept per frame; before
+    the geometry buffers: 0.9 MB peaks.)"""
     import tracemalloc
 
     from sparseworld.runtime.frames import resize_frame
@@ -475,5 +508,5 @@ def test_the_frame_loop_keeps_its_tensors_in_buffers(fast_k):
     finally:
         tracemalloc.stop()
     assert result.future[-1]["features"].shape == (cfg.num_instances, cfg.embed_dims)
-    assert peak - start < 1_000_000
+    assert peak - start < 150_000
     assert now - start < 100_000
