@@ -52,8 +52,10 @@ def ego_boxes(traj: np.ndarray, size: tuple[float, float], center_offset: float)
 
 
 def _transform(box: np.ndarray) -> fcl.Transform:
-    c, s = np.cos(box[2]), np.sin(box[2])
-    return fcl.Transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.array([box[0], box[1], 0.0]))
+    """The pose of a box row: its centre, and its yaw as a quaternion about z (python floats:
+    numpy scalars and a 3x3 matrix took twice as long, and a frame makes a few dozen)."""
+    half = 0.5 * float(box[2])
+    return fcl.Transform([math.cos(half), 0.0, 0.0, math.sin(half)], [float(box[0]), float(box[1]), 0.0])
 
 
 def box_object(box: np.ndarray) -> fcl.CollisionObject:
@@ -97,14 +99,16 @@ _DISTANCE = fcl.DistanceRequest(enable_nearest_points=True)
 _CONTACT = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
 
 
-def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> tuple[float, np.ndarray]:
-    """``(d, n)``: signed distance and the unit push direction of the ego (see module docstring).
+def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
+                    may_overlap: bool = True) -> tuple[float, np.ndarray]:
+    """``(d, n)``: signed distance and the unit push direction of the ego (see module docstring);
+    ``may_overlap=False`` (the boxes are known apart) skips the collision query.
 
     Boxes that just touch have no nearest-point direction: the push then runs from the
     agent's centre to the ego's.
     """
     contact = fcl.CollisionResult()
-    if fcl.collide(ego, agent, _CONTACT, contact):
+    if may_overlap and fcl.collide(ego, agent, _CONTACT, contact):
         c = contact.contacts[0]  # normal: from the ego towards the agent
         d, (px, py, _) = -float(c.penetration_depth), -c.normal
     else:
@@ -138,23 +142,42 @@ class EgoObjects:
 _NEAR_SLACK = 1e-6  # m: boxes that touch to rounding count as near (fcl decides)
 
 
+_REFINE_BELOW = 1.0  # m: bounding circles closer than this get the separating-axis gap
+
+
 def separation(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:
-    """``[C, P, K]``: the largest gap between the projections of ego box ``ego[c, t]`` and agent
-    box ``agents[t, k]`` onto the four box axes (ego ``[C, P, 5]`` or ``[P, 5]``; agents
-    ``[P, K, 5]``). A lower bound of the distance between the boxes, and <= 0 exactly when
-    they overlap (separating axes), so it screens the pairs fcl has to measure."""
-    e = ego.reshape(-1, *ego.shape[-2:])[:, :, None, :]  # [C, P, 1, 5]
-    el, ew = 0.5 * e[..., 3], 0.5 * e[..., 4]
-    al, aw = 0.5 * agents[..., 3], 0.5 * agents[..., 4]  # [P, K]
-    dx, dy = agents[..., 0] - e[..., 0], agents[..., 1] - e[..., 1]  # [C, P, K]
-    ce, se = np.cos(e[..., 2]), np.sin(e[..., 2])
-    ca, sa = np.cos(agents[..., 2]), np.sin(agents[..., 2])
+    """``[C, P, K]``: a lower bound of the distance between ego box ``ego[c, t]`` and agent box
+    ``agents[t, k]`` (ego ``[C, P, 5]`` or ``[P, 5]``; agents ``[P, K, 5]``) that is <= 0 exactly
+    when they overlap, to screen the pairs fcl has to measure: the largest gap between the
+    boxes' projections onto their four axes (separating axes) where their bounding circles
+    come within ``_REFINE_BELOW``, the gap between the circles elsewhere (most pairs: far apart)."""
+    e = ego.reshape(-1, *ego.shape[-2:])  # [C, P, 5]
+    dx, dy = agents[None, ..., 0] - e[..., None, 0], agents[None, ..., 1] - e[..., None, 1]  # [C, P, K]
+    sep = np.sqrt(dx * dx + dy * dy)  # (np.hypot is several times slower)
+    sep -= 0.5 * np.sqrt(e[..., 3] ** 2 + e[..., 4] ** 2)[..., None]
+    sep -= 0.5 * np.sqrt(agents[..., 3] ** 2 + agents[..., 4] ** 2)
+    c, t, k = np.nonzero(sep < _REFINE_BELOW)
+    sep[c, t, k] = _axis_gap(e[c, t], agents[t, k], dx[c, t, k], dy[c, t, k])
+    return sep
+
+
+def _axis_gap(e: np.ndarray, a: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """Separating-axis gap of box rows ``e`` and ``a`` (``[n, 5]``; centre offset ``dx, dy``)."""
+    el, ew, al, aw = 0.5 * e[:, 3], 0.5 * e[:, 4], 0.5 * a[:, 3], 0.5 * a[:, 4]
+    ce, se, ca, sa = np.cos(e[:, 2]), np.sin(e[:, 2]), np.cos(a[:, 2]), np.sin(a[:, 2])
     c, s = np.abs(ce * ca + se * sa), np.abs(se * ca - ce * sa)  # |cos|, |sin| of the relative yaw
     gaps = (np.abs(dx * ce + dy * se) - el - al * c - aw * s,
             np.abs(dy * ce - dx * se) - ew - al * s - aw * c,
             np.abs(dx * ca + dy * sa) - al - el * c - ew * s,
             np.abs(dy * ca - dx * sa) - aw - el * s - ew * c)
     return np.maximum(np.maximum(gaps[0], gaps[1]), np.maximum(gaps[2], gaps[3]))
+
+
+def separations(ego: np.ndarray, forecasts: list["Obstacles"]) -> list[np.ndarray]:
+    """:func:`separation` of ego boxes ``[C, P, 5]`` from the boxes of each forecast (``[C, P, K_f]``
+    each), computed in one call over all of them (numpy's per-call overhead dominates here)."""
+    sep = separation(ego, np.concatenate([f.boxes for f in forecasts], axis=1))
+    return np.split(sep, np.cumsum([f.boxes.shape[1] for f in forecasts])[:-1], axis=2)
 
 
 def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float,
@@ -186,18 +209,20 @@ class Obstacles:
             obj = self._objects[(t, k)] = self._make(self.boxes[t, k])
         return obj
 
-    def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: EgoObjects | None = None,
+    def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: list[EgoObjects] | None = None,
             sep: np.ndarray | None = None) -> np.ndarray:
-        """Safety Adjustment Vectors ``[P, 2]`` of ego boxes ``[P, 5]`` (see the module docstring);
-        ``ego_objects``: their fcl objects, ``sep``: ``[P, K]`` separations, if made already."""
-        out = np.zeros((len(ego), 2))
-        objs = EgoObjects(ego) if ego_objects is None else ego_objects
-        near = near_mask(ego, self.boxes, self.mask, theta, None if sep is None else sep[None])
-        for t, k in np.argwhere(near):
-            d, n = signed_distance(objs[t], self.object(t, k))
+        """Safety Adjustment Vectors ``[C, P, 2]`` of the C trajectories of ego boxes ``[C, P, 5]``
+        (``[P, 2]`` of ``[P, 5]``; see the module docstring); ``ego_objects``: their fcl objects,
+        one :class:`EgoObjects` per trajectory, ``sep``: ``[C, P, K]`` separations, if made already."""
+        egos = ego.reshape(-1, *ego.shape[-2:])
+        objs = [EgoObjects(e) for e in egos] if ego_objects is None else ego_objects
+        sep = separation(egos, self.boxes) if sep is None else sep
+        out = np.zeros(egos.shape[:2] + (2,))
+        for c, t, k in np.argwhere(_near_each(sep, self.mask, theta)):
+            d, n = signed_distance(objs[c][t], self.object(t, k), may_overlap=sep[c, t, k] <= _NEAR_SLACK)
             if d < theta:
-                out[t] += (theta - d) * n
-        return out
+                out[c, t] += (theta - d) * n
+        return out.reshape(ego.shape[:-1] + (2,))
 
 
 def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[EgoObjects],
@@ -207,7 +232,7 @@ def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[E
     one of the C ego boxes, and each ego box that may touch one of them is checked against it
     (``seps``: per forecast, separations ``[C, P, K]``, if made already)."""
     egos = egos.reshape(-1, *egos.shape[-2:])
-    seps = seps or [separation(egos, f.boxes) for f in forecasts]
+    seps = seps or separations(egos, forecasts)
     near = [_near_each(sep, f.mask, 0.0) for f, sep in zip(forecasts, seps)]  # [C, P, K] per forecast
     touching = np.any([n.any(axis=2) for n in near], axis=0)  # [C, P]
     hit = np.zeros(egos.shape[:2], bool)
@@ -229,8 +254,10 @@ def sav_vectors(ego_xy: np.ndarray, ego_size: tuple[float, float], center_offset
     return Obstacles(agent_boxes, agent_mask).sav(ego_boxes(ego_xy, ego_size, center_offset), theta)
 
 
-def scl(vectors: np.ndarray) -> float:
-    """Safety-Critical Loss value: mean norm of the non-zero adjustment vectors (0 if none)."""
+def scl(vectors: np.ndarray) -> float | np.ndarray:
+    """Safety-Critical Loss value: mean norm of the non-zero adjustment vectors ``[..., P, 2]``
+    (0 if none); a float for one trajectory, an array over the leading axes for several."""
     norms = np.linalg.norm(vectors, axis=-1)
-    active = norms > 0
-    return float(norms[active].sum() / active.sum()) if active.any() else 0.0
+    active = (norms > 0).sum(axis=-1)
+    value = np.where(active > 0, norms.sum(axis=-1) / np.maximum(active, 1), 0.0)
+    return float(value) if value.ndim == 0 else value

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .safety import (THETA, BoxPool, EgoObjects, Obstacles, collisions, ego_boxes, scl, separation,
+from .safety import (THETA, BoxPool, EgoObjects, Obstacles, collisions, ego_boxes, scl, separations,
                      trajectory_headings)
 
 CANDIDATES = ("base", "future", "refined")
@@ -85,12 +85,13 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
     egos = ego_boxes(trajs, ego_size, center_offset)  # [3, P, 5]
     objects = [EgoObjects(e, pool) for e in egos]
     obstacles = [Obstacles(b, m, pool) for b, m in forecasts]
-    seps = [separation(egos, obs.boxes) for obs in obstacles]  # [3, P, K] per forecast: screens fcl's queries
+    seps = separations(egos, obstacles)  # [3, P, K] per forecast: screens fcl's queries
     steps = collisions(obstacles, egos, objects, seps)  # under either forecast
-    reports = {}
-    for i, name in enumerate(names):
-        worst = max((obs.sav(egos[i], theta, objects[i], sep[i]) for obs, sep in zip(obstacles, seps)), key=scl)
-        reports[name] = CandidateReport(name, trajs[i], bool(steps[i].any()), steps[i], scl(worst), worst)
+    savs = np.stack([obs.sav(egos, theta, objects, sep) for obs, sep in zip(obstacles, seps)])  # [F, 3, P, 2]
+    scls = scl(savs)  # [F, 3]
+    worst = scls.argmax(axis=0)  # per candidate the forecast with the higher SCL (the first on ties)
+    reports = {name: CandidateReport(name, trajs[i], bool(steps[i].any()), steps[i], float(scls[worst[i], i]),
+                                     savs[worst[i], i]) for i, name in enumerate(names)}
     free = [n for n in TIE_ORDER if not reports[n].collides]
     eligible = free or list(TIE_ORDER)
     lowest = min(reports[n].scl for n in eligible)
