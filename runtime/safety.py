@@ -33,22 +33,29 @@ def trajectory_headings(traj: np.ndarray, start: np.ndarray | None = None, start
     (``start``, default the origin, before the first); a step shorter than MIN_HEADING_STEP keeps
     the previous heading (``start_yaw`` before the first move)."""
     traj = np.asarray(traj, dtype=np.float64)
-    start = np.zeros(traj.shape[:-2] + (1, 2)) if start is None else np.asarray(start, np.float64)[..., None, :]
-    steps = np.diff(np.concatenate([start, traj], axis=-2), axis=-2)
-    moving = np.hypot(steps[..., 0], steps[..., 1]) >= MIN_HEADING_STEP
-    raw = np.arctan2(steps[..., 1], steps[..., 0])
-    idx = np.arange(traj.shape[-2])
-    last = np.maximum.accumulate(np.where(moving, idx, -1), axis=-1)  # last moving step so far
-    carried = np.take_along_axis(raw, np.maximum(last, 0), axis=-1)
+    steps = traj.copy()
+    steps[..., 1:, :] -= traj[..., :-1, :]
+    if start is not None:
+        steps[..., 0, :] -= start
+    sx, sy = steps[..., 0], steps[..., 1]
+    moving = sx * sx + sy * sy >= MIN_HEADING_STEP ** 2
+    raw = np.arctan2(sy, sx)
+    last = np.where(moving, np.arange(traj.shape[-2]), -1)  # the last moving step so far
+    np.maximum.accumulate(last, axis=-1, out=last)
+    flat = raw.reshape(-1, raw.shape[-1])
+    carried = flat[np.arange(len(flat))[:, None], np.maximum(last, 0).reshape(flat.shape)].reshape(raw.shape)
     return np.where(last >= 0, carried, np.asarray(start_yaw, np.float64)[..., None])
 
 
 def ego_boxes(traj: np.ndarray, size: tuple[float, float], center_offset: float) -> np.ndarray:
     """Ego boxes ``[..., P, 5]`` along trajectories ``[..., P, 2]`` of its reference point."""
     traj = np.asarray(traj, dtype=np.float64)
-    yaw = trajectory_headings(traj)
-    centre = traj + center_offset * np.stack([np.cos(yaw), np.sin(yaw)], -1)
-    return np.concatenate([centre, yaw[..., None], np.broadcast_to(np.asarray(size, np.float64), yaw.shape + (2,))], -1)
+    out = np.empty(traj.shape[:-1] + (5,))
+    out[..., 2] = yaw = trajectory_headings(traj)
+    out[..., 0] = traj[..., 0] + center_offset * np.cos(yaw)
+    out[..., 1] = traj[..., 1] + center_offset * np.sin(yaw)
+    out[..., 3:] = size
+    return out
 
 
 def _transform(box: np.ndarray) -> fcl.Transform:
@@ -75,6 +82,7 @@ class BoxPool:
     def __init__(self):
         self._items: list[tuple[fcl.Box, fcl.CollisionObject]] = []
         self._used = 0
+        self._translation, self._quaternion = np.zeros(3), np.zeros(4)  # reused: cheaper than a Transform
 
     def reset(self) -> None:
         self._used = 0
@@ -87,7 +95,10 @@ class BoxPool:
         self._used += 1
         geom.side = (float(box[3]), float(box[4]), _PRISM_HEIGHT)
         geom.computeLocalAABB()
-        obj.setTransform(_transform(box))
+        t, q, half = self._translation, self._quaternion, 0.5 * float(box[2])
+        t[0], t[1], q[0], q[3] = box[0], box[1], math.cos(half), math.sin(half)  # yaw about z
+        obj.setTranslation(t)
+        obj.setQuatRotation(q)
         return obj
 
 
@@ -234,7 +245,9 @@ def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[E
     egos = egos.reshape(-1, *egos.shape[-2:])
     seps = seps or separations(egos, forecasts)
     near = [_near_each(sep, f.mask, 0.0) for f, sep in zip(forecasts, seps)]  # [C, P, K] per forecast
-    touching = np.any([n.any(axis=2) for n in near], axis=0)  # [C, P]
+    touching = near[0].any(axis=2)  # [C, P]
+    for n in near[1:]:
+        touching |= n.any(axis=2)
     hit = np.zeros(egos.shape[:2], bool)
     for t in np.flatnonzero(touching.any(axis=0)):
         manager = fcl.DynamicAABBTreeCollisionManager()

@@ -60,16 +60,15 @@ def forecast_boxes(motions: list[tuple[np.ndarray, np.ndarray]], anchors: np.nda
     ``[P, n, 5]`` and mask ``[P, n]`` from the best motion mode of each of the ``n`` agent slots
     that hold an obstacle (occupied, score at least MIN_OBSTACLE_SCORE)."""
     keep = np.flatnonzero(mask & (score >= MIN_OBSTACLE_SCORE))
-    n = len(keep)
-    paths = np.stack([motion[keep, score_[keep].argmax(-1), :steps] for motion, score_ in motions])  # [F, n, P, 2]
-    paths = paths.astype(np.float64)
     a = anchors[keep].astype(np.float64)
-    lead = paths.shape[:2]
-    yaw = trajectory_headings(paths, np.broadcast_to(a[:, :2], (*lead, 2)),
-                              np.broadcast_to(np.arctan2(a[:, 6], a[:, 7]), lead))  # [F, n, P]
-    size = np.broadcast_to(np.exp(a[:, 3:5])[:, None], (n, steps, 2))  # [n, P, 2]
-    return [(np.concatenate([p, y[..., None], size], -1).transpose(1, 0, 2), np.ones((steps, n), bool))
-            for p, y in zip(paths, yaw)]
+    boxes = np.empty((len(motions), steps, len(keep), 5))  # [F, P, n, 5]
+    for f, (motion, score_) in enumerate(motions):
+        boxes[f, :, :, :2] = motion[keep, score_[keep].argmax(-1), :steps].transpose(1, 0, 2)
+    yaw = trajectory_headings(boxes[..., :2].transpose(0, 2, 1, 3), a[:, :2], np.arctan2(a[:, 6], a[:, 7]))
+    boxes[..., 2] = yaw.transpose(0, 2, 1)
+    boxes[..., 3:] = np.exp(a[:, 3:5])
+    occupied = np.ones((steps, len(keep)), bool)
+    return [(b, occupied) for b in boxes]
 
 
 def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[np.ndarray, np.ndarray]],
