@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from sparseworld.export.onnx_export import quiet_logs
+from sparseworld.models.cost import attention_flops, slot_attention_flops
 from sparseworld.models.layers import FFN, AttentionBlock, slot_attention, slot_context
 from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.contracts import action_dim
@@ -90,8 +91,8 @@ def dense_inputs(cfg: ModelConfig) -> dict[str, np.ndarray]:
 def dense_flops(cfg: ModelConfig) -> int:
     """Analytic FLOPs of one dense step (matrix products, as models/cost.py counts)."""
     d, t, m = cfg.embed_dims, (GRID // PATCH) ** 2, cfg.cache_frames
-    attn = lambda lq, lk, batch=1: batch * (4 * lq * d * d + 4 * lk * d * d + 4 * lq * lk * d)  # noqa: E731
-    per_layer = attn(t, t) + attn(1, m + 1, batch=t) + attn(t, 1) + 4 * t * d * cfg.ffn_dims
+    per_layer = (attention_flops(d, t, t) + slot_attention_flops(d, m + 1, t) + attention_flops(d, t, 1)
+                 + 4 * t * d * cfg.ffn_dims)
     conv = 2 * t * HEIGHTS * PATCH * PATCH * d
     return int(2 * conv + cfg.decoder_layers * per_layer + 2 * action_dim(cfg) * d)
 

@@ -14,9 +14,11 @@ import contextlib
 import io
 import logging
 import warnings
+from collections import Counter
 from pathlib import Path
 
 import onnx
+from onnx import numpy_helper
 import torch
 
 from sparseworld.models.inputs import example_inputs
@@ -44,6 +46,7 @@ def export_stage(module: Stage, cfg: ModelConfig, path: Path, opset: int = DEFAU
                           output_names=list(contract.output_names), opset_version=opset, dynamo=True,
                           external_data=False, optimize=True, verbose=False)
     model = onnx.load(str(path))
+    fold_weight_transposes(model)
     del model.metadata_props[:]
     for key, value in (("sparseworld.stage", module.name), ("sparseworld.manifest_format", str(FORMAT_VERSION)),
                        ("sparseworld.config", cfg.name)):
@@ -51,6 +54,25 @@ def export_stage(module: Stage, cfg: ModelConfig, path: Path, opset: int = DEFAU
     onnx.save(model, str(path))
     check_graph(path, module.name, cfg, opset)
     return model
+
+
+def fold_weight_transposes(model: onnx.ModelProto) -> int:
+    """Store transposed each weight the graph only reads through a ``Transpose`` (a layer applied
+    twice, e.g. a slot attention's key projection of the token and of its cached frames, makes
+    the exporter emit one shared transpose), so that every weight MatMul reads a constant: the
+    int8 pass quantizes only those. Returns how many were folded."""
+    weights = {w.name: w for w in model.graph.initializer}
+    reads = Counter(i for n in model.graph.node for i in n.input)
+    folded = [n for n in model.graph.node if n.op_type == "Transpose" and reads[n.input[0]] == 1
+              and n.input[0] in weights]
+    for node in folded:
+        weight = weights[node.input[0]]
+        array = numpy_helper.to_array(weight)
+        perm = next((list(a.ints) for a in node.attribute if a.name == "perm"), list(range(array.ndim))[::-1])
+        model.graph.initializer.remove(weight)
+        model.graph.initializer.append(numpy_helper.from_array(array.transpose(perm), node.output[0]))
+        model.graph.node.remove(node)
+    return len(folded)
 
 
 @contextlib.contextmanager

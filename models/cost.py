@@ -20,9 +20,15 @@ def _mlp(tokens: int, i: int, o: int, layers: int = 2) -> int:
     return _linear(tokens, i, h) + (layers - 2) * _linear(tokens, h, h) + _linear(tokens, h, o)
 
 
-def _attention(d: int, lq: int, lk: int, batch: int = 1) -> int:
+def attention_flops(d: int, lq: int, lk: int, batch: int = 1) -> int:
     """q/k/v/out projections plus the two attention products."""
     return batch * (2 * _linear(lq, d, d) + 2 * _linear(lk, d, d) + 4 * lq * lk * d)
+
+
+def slot_attention_flops(d: int, queue: int, slots: int) -> int:
+    """``layers.slot_attention`` over ``slots`` tokens, each with a queue of ``queue`` keys: the
+    projections only (its scores and weighted sums are element-wise)."""
+    return slots * (2 * _linear(1, d, d) + 2 * _linear(queue, d, d))
 
 
 def _ffn(cfg: ModelConfig, tokens: int) -> int:
@@ -47,8 +53,8 @@ def _core(cfg: ModelConfig, layers: int, context: int) -> int:
     d, a, m, n = cfg.embed_dims, cfg.num_agents, cfg.num_map, cfg.num_instances
     k_a, k_m = min(cfg.topk_agents, a), min(cfg.topk_map, m)
     pos = _agent_anchor(cfg, a + 1 + context * a) + _map_anchor(cfg, m)
-    per_layer = (_attention(d, 1, context + 1, batch=n) + _attention(d, a + 1, k_a + 1)
-                 + _attention(d, a + 1, k_m + 1) + _ffn(cfg, n))
+    per_layer = (slot_attention_flops(d, context + 1, n) + attention_flops(d, a + 1, k_a + 1)
+                 + attention_flops(d, a + 1, k_m + 1) + _ffn(cfg, n))
     return pos + layers * per_layer
 
 
@@ -72,8 +78,9 @@ def _dreamer(cfg: ModelConfig) -> int:
     frames = cfg.cache_frames + 1  # the cached ones and the current one (time 0, pose 0)
     embeds = (_agent_anchor(cfg, a + 1) + _map_anchor(cfg, m) + _fourier(cfg, frames, 1) + _fourier(cfg, frames, 3)
               + _fourier(cfg, 1, 2) + _fourier(cfg, p, 2) + _linear(1, cfg.num_commands, d))
-    layers = sum(_attention(d, n, n) + _attention(d, 1, frames, batch=n) + (_attention(d, n, n) if i else 0)
-                 + _attention(d, n, p + 2) + _ffn(cfg, n) for i in range(cfg.decoder_layers))
+    layers = sum(attention_flops(d, n, n) + slot_attention_flops(d, frames, n)
+                 + (attention_flops(d, n, n) if i else 0) + attention_flops(d, n, p + 2) + _ffn(cfg, n)
+                 for i in range(cfg.decoder_layers))
     heads = _mlp(a, d, 1) + _mlp(a, d, 11) + _mlp(m, d, 1) + _mlp(m, d, 2 * cfg.map_points)
     return embeds + layers + heads
 
@@ -81,7 +88,7 @@ def _dreamer(cfg: ModelConfig) -> int:
 def _planning_refiner(cfg: ModelConfig) -> int:
     keys = cfg.future_steps * cfg.num_instances
     return (_fourier(cfg, cfg.future_steps, 3)
-            + cfg.refiner_layers * (_attention(cfg.embed_dims, 1, keys) + _ffn(cfg, 1)) + _plan_head(cfg))
+            + cfg.refiner_layers * (attention_flops(cfg.embed_dims, 1, keys) + _ffn(cfg, 1)) + _plan_head(cfg))
 
 
 def stage_flops(cfg: ModelConfig) -> dict[str, int]:

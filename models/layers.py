@@ -132,21 +132,32 @@ def gather_tokens(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 def slot_context(ctx: torch.Tensor, ctx_pos: torch.Tensor, ctx_mask: torch.Tensor):
-    """Flatten a per-slot temporal context once: ``[B, L, N, D]`` -> ``[B*N, L, D]`` (and mask ``[B*N, L]``)."""
+    """A per-slot temporal context ``[B, L, N, D]`` (positions likewise, mask ``[B, L, N]``), flattened
+    once for every layer: values ``[B*N, L, D]``, keys (values plus positions) ``[B*N, L, D]`` and
+    the mask ``[B*N, L]``."""
     b, length, n, d = ctx.shape
-    return (ctx.transpose(1, 2).reshape(b * n, length, d), ctx_pos.transpose(1, 2).reshape(b * n, length, d),
+    return (ctx.transpose(1, 2).reshape(b * n, length, d), (ctx + ctx_pos).transpose(1, 2).reshape(b * n, length, d),
             ctx_mask.transpose(1, 2).reshape(b * n, length))
 
 
 def slot_attention(block: AttentionBlock, x: torch.Tensor, pos: torch.Tensor, self_pos: torch.Tensor, context) -> torch.Tensor:
     """Each token ``x [B, N, D]`` attends its own queue: itself, then its slot in every context frame.
 
-    The token itself is always a valid key, so no row is fully masked (an empty cache included).
+    ``block``'s math (pre-norm query, keys = token + position, values = token, softmax over
+    masked keys) written out for a queue of 1 + L keys, without concatenating the queue: the
+    context's keys and values are projected once per layer and no ``[B*N, 1 + L, D]`` copies
+    are made (they were most of the stages' peak memory). The token itself is always a valid
+    key, so no row is fully masked (an empty cache included).
     """
     b, n, d = x.shape
-    ctx, ctx_pos, ctx_keep = context
-    flat = x.reshape(b * n, 1, d)
-    keys = torch.cat([flat, ctx], 1)
-    key_pos = torch.cat([self_pos.reshape(b * n, 1, d), ctx_pos], 1)
-    keep = torch.cat([torch.ones_like(ctx_keep[:, :1]), ctx_keep], 1)
-    return block(flat, pos.reshape(b * n, 1, d), keys, key_pos, keep).reshape(b, n, d)
+    value, key, keep = context
+    attn = block.attn
+    h = attn.heads
+    rows, length = value.shape[:2]
+    q = attn.q(block.norm(x) + pos).reshape(rows, 1, h, d // h) * (d // h) ** -0.5  # [B*N, 1, H, Dh]
+    scores = torch.cat([(q * attn.k(x + self_pos).reshape(rows, 1, h, d // h)).sum(-1),
+                        (q * attn.k(key).reshape(rows, length, h, d // h)).sum(-1)], 1)  # [B*N, 1+L, H]
+    bias = torch.cat([torch.zeros_like(keep[:, :1], dtype=x.dtype), torch.where(keep, 0.0, MASKED)], 1)
+    p = torch.softmax(scores + bias[..., None], dim=1)[..., None]  # [B*N, 1+L, H, 1]
+    out = p[:, 0] * attn.v(x).reshape(rows, h, d // h) + (p[:, 1:] * attn.v(value).reshape(rows, length, h, d // h)).sum(1)
+    return x + attn.out(out.reshape(b, n, d))

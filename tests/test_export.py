@@ -250,3 +250,38 @@ def test_fast_path_export_validates_its_k_slot_graphs_and_the_runtime_runs_it(tm
     for step in keyframe_steps(scene)[:2]:
         r = rt.step(build_frame(scene, int(step), CFG.frame_config(ground_truth=False)))
         assert np.isfinite(r.plan).all() and r.forecast_agents.anchors.shape[1] == CFG.num_agents
+
+
+def test_weights_read_through_a_shared_transpose_are_stored_transposed(tmp_path):
+    """A weight two MatMuls read through one Transpose (what the exporter emits for a layer applied
+    twice) becomes a transposed initializer both read directly; the outputs are unchanged."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    from sparseworld.export.onnx_export import fold_weight_transposes
+
+    w = np.arange(12, dtype=np.float32).reshape(3, 4)
+    nodes = [helper.make_node("Transpose", ["w"], ["wt"], perm=[1, 0]),
+             helper.make_node("MatMul", ["a", "wt"], ["y1"]), helper.make_node("MatMul", ["b", "wt"], ["y2"])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info(n, TensorProto.FLOAT, [2, 4]) for n in "ab"],
+                              [helper.make_tensor_value_info(n, TensorProto.FLOAT, [2, 3]) for n in ("y1", "y2")],
+                              [numpy_helper.from_array(w, "w")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    feeds = {"a": np.ones((2, 4), np.float32), "b": np.arange(8, dtype=np.float32).reshape(2, 4)}
+    before = ort.InferenceSession(model.SerializeToString()).run(None, feeds)
+    assert fold_weight_transposes(model) == 1
+    assert [n.op_type for n in model.graph.node] == ["MatMul", "MatMul"]
+    assert [i.name for i in model.graph.initializer] == ["wt"] and list(model.graph.initializer[0].dims) == [4, 3]
+    after = ort.InferenceSession(model.SerializeToString()).run(None, feeds)
+    for x, y in zip(before, after):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_every_weight_matmul_of_an_exported_stage_reads_a_constant(exported):
+    """So that the int8 pass can quantize them all (it skips a MatMul whose weight is computed)."""
+    folder = exported[0]
+    for stage in ("baseline_head", "dreamer_step", "future_planner", "motion_refiner"):
+        model = onnx.load(str(folder / f"{stage}.onnx"))
+        weights = {w.name for w in model.graph.initializer}
+        transposed = [n.name for n in model.graph.node if n.op_type == "Transpose" and n.input[0] in weights]
+        assert not transposed, (stage, transposed)

@@ -241,3 +241,26 @@ def test_baseline_head_on_a_real_nuscenes_frame():
     torch.testing.assert_close(out["motion_score"][0, valid].sum(-1), torch.ones(int(valid.sum())))
     assert out["action"].shape == (1, 2 + 2 * cfg.plan_steps + cfg.num_commands)
     assert out["action"][0, -cfg.num_commands:].argmax() == frame.ego.command
+
+
+def test_slot_attention_is_the_block_over_each_tokens_concatenated_queue():
+    """The written-out slot attention (no [B*N, 1+L, D] copies) against the attention block run on
+    each token's queue laid out explicitly (itself, then its slot in the L frames), masked keys
+    included."""
+    from sparseworld.models.layers import AttentionBlock, slot_attention, slot_context
+
+    torch.manual_seed(0)
+    b, n, d, length = 2, 7, 32, 3
+    block = AttentionBlock(d, 4)
+    x, pos, self_pos = torch.randn(3, b, n, d)
+    ctx, ctx_pos = torch.randn(2, b, length, n, d)
+    mask = torch.rand(b, length, n) > 0.4
+    mask[0, :, 0] = False  # a token with an empty queue attends itself alone
+    got = slot_attention(block, x, pos, self_pos, slot_context(ctx, ctx_pos, mask))
+    queue = torch.cat([x[:, None], ctx], 1).transpose(1, 2).reshape(b * n, 1 + length, d)
+    queue_pos = torch.cat([self_pos[:, None], ctx_pos], 1).transpose(1, 2).reshape(b * n, 1 + length, d)
+    keep = torch.cat([torch.ones(b, 1, n, dtype=torch.bool), mask], 1).transpose(1, 2).reshape(b * n, 1 + length)
+    want = block(x.reshape(b * n, 1, d), pos.reshape(b * n, 1, d), queue, queue_pos, keep).reshape(b, n, d)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    alone = block(x[:1, :1], pos[:1, :1], x[:1, :1], self_pos[:1, :1], torch.ones(1, 1, dtype=torch.bool))
+    torch.testing.assert_close(got[:1, :1], alone, atol=1e-5, rtol=1e-5)

@@ -64,7 +64,7 @@ from .data import INPUT_FIELDS, DataConfig, SequenceKey, SequenceStore, collate,
     sequence_keys
 from .scl import DEFAULT_THETA, forecast_boxes, motion_boxes, safety_critical_loss, sav_vectors
 
-STATE_FORMAT = "sparseworld-train-state-1"
+STATE_FORMAT = "sparseworld-train-state-2"  # 2: the memory queues keep map centroids
 STAGE_NAMES = {1: "baseline", 2: "world", 3: "refiners"}
 TRAINED = {1: ("baseline_head",), 2: ("dreamer_step", "future_planner"), 3: ("motion_refiner", "planning_refiner")}
 SCL_MIN_SCORE = 0.3  # agents below this confidence are not obstacles of the Safety-Critical Loss
@@ -220,7 +220,7 @@ class Streams:
 
     # --- state for resume
 
-    _RING = ("feature", "agent_anchor", "map_points", "mask", "track_id", "pose", "time")
+    _RING = ("feature", "agent_anchor", "map_centroid", "mask", "track_id", "pose", "time")
 
     def state(self) -> tuple[dict, dict[str, torch.Tensor]]:
         meta = {"epoch": self.epoch, "cursor": self.cursor, "seq": self.seq, "pos": self.pos,
