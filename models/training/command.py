@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from sparseworld.paths import shipped_scenes
+from sparseworld.runtime.safety import THETA
 
 from . import schedule
 
@@ -72,10 +73,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="training scenes: folders or *.pkl files, each optionally SRC@offsets (default: see below)")
     g.add_argument("--val", nargs="*", default=None, metavar="SRC",
                    help="validation scenes for model selection (default: the NGSIM val split; none: --val)")
-    g.add_argument("--cache", type=Path, default=Path("out/train-cache"),
-                   help="where built training frames are cached (default out/train-cache)")
-    g.add_argument("--oracle-offsets", nargs="*", type=int, default=[0, 2], metavar="K",
-                   help="keyframe offsets built with exact inputs; the others get camera-like noise (default 0 2)")
+    g.add_argument("--cache", type=Path, default=Path(schedule.CACHE),
+                   help=f"where built training frames are cached (default {schedule.CACHE})")
+    g.add_argument("--oracle-offsets", nargs="*", type=int, default=list(schedule.ORACLE_OFFSETS), metavar="K",
+                   help="keyframe offsets built with exact inputs; the others get camera-like noise "
+                        f"(default {_listed(schedule.ORACLE_OFFSETS)})")
     s = p.add_argument_group("schedule")
     s.add_argument("--stages", nargs="+", type=int, default=[1, 2, 3], choices=(1, 2, 3),
                    help="stages to run, in order (default 1 2 3)")
@@ -85,22 +87,28 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help=f"rows per process and step: one value, or one per stage (default {_listed(schedule.BATCH)})")
     s.add_argument("--lr", nargs="+", type=float, default=list(schedule.LR), metavar="LR",
                    help=f"peak learning rate: one value, or one per stage (default {_listed(schedule.LR)})")
-    s.add_argument("--weight-decay", type=float, default=1e-3, help="AdamW weight decay (default 1e-3)")
-    s.add_argument("--clip", type=float, default=10.0, help="gradient norm clip (default 10)")
-    s.add_argument("--warmup", type=int, default=50, help="linear warm-up steps of each stage (default 50)")
+    s.add_argument("--weight-decay", type=float, default=schedule.WEIGHT_DECAY,
+                   help=f"AdamW weight decay (default {schedule.WEIGHT_DECAY:g})")
+    s.add_argument("--clip", type=float, default=schedule.CLIP, help=f"gradient norm clip (default {schedule.CLIP:g})")
+    s.add_argument("--warmup", type=int, default=schedule.WARMUP,
+                   help=f"linear warm-up steps of each stage (default {schedule.WARMUP})")
     s.add_argument("--loss-weight", nargs="+", default=[], metavar="NAME=W",
                    help="override loss weights, e.g. --loss-weight scl=0.3 (names: the fields of "
                         "losses.LossWeights)")
-    s.add_argument("--theta", type=float, default=0.5, help="safety margin of the Safety-Critical Loss, m (0.5)")
-    s.add_argument("--val-every", type=int, default=250,
-                   help="validate every N steps and keep each stage's best weights (default 250; 0: at stage ends only)")
+    s.add_argument("--theta", type=float, default=THETA,
+                   help=f"safety margin of the Safety-Critical Loss, m (default {THETA})")
+    s.add_argument("--val-every", type=int, default=schedule.VAL_EVERY,
+                   help=f"validate every N steps and keep each stage's best weights (default {schedule.VAL_EVERY}; "
+                        "0: at stage ends only)")
     o = p.add_argument_group("output and runs")
     o.add_argument("--out", type=Path, default=None,
                    help="checkpoint to write (default out/train/CONFIG.safetensors)")
     o.add_argument("--state", type=Path, default=None,
                    help="training state for --resume (default: next to --out, *.train-state.safetensors)")
-    o.add_argument("--save-every", type=int, default=200, help="steps between training-state saves (default 200)")
-    o.add_argument("--log-every", type=int, default=25, help="steps per entry of the loss history (default 25)")
+    o.add_argument("--save-every", type=int, default=schedule.SAVE_EVERY,
+                   help=f"steps between training-state saves (default {schedule.SAVE_EVERY})")
+    o.add_argument("--log-every", type=int, default=schedule.LOG_EVERY,
+                   help=f"steps per entry of the loss history (default {schedule.LOG_EVERY})")
     o.add_argument("--resume", type=Path, default=None, metavar="STATE",
                    help="continue an interrupted run exactly from its training state")
     o.add_argument("--init", type=Path, default=None, metavar="CKPT",

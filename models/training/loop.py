@@ -82,16 +82,16 @@ class TrainConfig:
     steps: tuple[int, int, int] = schedule.STEPS
     batch: tuple[int, int, int] = schedule.BATCH  # rows per process and step
     lr: tuple[float, float, float] = schedule.LR
-    weight_decay: float = 1e-3
-    warmup: int = 50
-    clip: float = 10.0
+    weight_decay: float = schedule.WEIGHT_DECAY
+    warmup: int = schedule.WARMUP
+    clip: float = schedule.CLIP
     seed: int = 0
-    oracle_offsets: tuple[int, ...] = (0, 2)
+    oracle_offsets: tuple[int, ...] = schedule.ORACLE_OFFSETS
     theta: float = DEFAULT_THETA
-    val_every: int = 250  # steps between validations (0: only at the end of each stage)
-    log_every: int = 25
-    save_every: int = 200
-    cache: str = "out/train-cache"
+    val_every: int = schedule.VAL_EVERY  # steps between validations (0: only at the end of each stage)
+    log_every: int = schedule.LOG_EVERY
+    save_every: int = schedule.SAVE_EVERY
+    cache: str = schedule.CACHE
     weights: L.LossWeights = field(default_factory=L.LossWeights)
 
     def to_json(self) -> str:

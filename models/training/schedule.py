@@ -4,3 +4,11 @@ shows it without importing PyTorch; :class:`.loop.TrainConfig` takes its default
 STEPS = (2500, 700, 900)  # optimizer steps of stages 1, 2, 3
 BATCH = (16, 8, 8)  # rows per process and step
 LR = (4e-4, 3e-4, 3e-4)
+WEIGHT_DECAY = 1e-3  # AdamW
+CLIP = 10.0  # gradient norm clip
+WARMUP = 50  # linear warm-up steps of each stage
+VAL_EVERY = 250  # steps between validations (0: only at the end of each stage)
+SAVE_EVERY = 200  # steps between training-state saves
+LOG_EVERY = 25  # steps per entry of the loss history
+ORACLE_OFFSETS = (0, 2)  # keyframe offsets built with exact inputs (the others get camera-like noise)
+CACHE = "out/train-cache"  # where built training frames are cached

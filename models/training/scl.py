@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import torch
 
-MIN_HEADING_STEP = 0.2  # m: a shorter plan step keeps the previous heading
-DEFAULT_THETA = 0.5  # m: the safety margin
+from sparseworld.runtime.safety import MIN_HEADING_STEP  # the twins share the heading rule
+from sparseworld.runtime.safety import THETA as DEFAULT_THETA  # m: the safety margin
+
 _EPS = 1e-12
 
 
