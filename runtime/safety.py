@@ -11,8 +11,8 @@ collision query with contacts when overlapping, which for two boxes is the exact
 translation) and ``n_k`` the unit vector pushing the ego away (disjoint: from the agent's
 nearest point to the ego's; overlapping: against the contact normal). fcl's signed-distance
 query is not used for overlaps: its EPA witness points vary with the process's heap state
-(by ~1e-13 m where faces are parallel), which made identical runtimes differ bitwise. Then ``v_t = sum_{k: d_k < theta} (theta - d_k) n_k`` — the first-order
-minimum perturbation that puts the ego at least theta from every agent — and
+(by ~1e-13 m where faces are parallel), which made identical runtimes differ bitwise.
+Then ``v_t = sum_{k: d_k < theta} (theta - d_k) n_k`` — the first-order minimum perturbation that puts the ego at least theta from every agent — and
 ``SCL = sum_t ||v_t|| / #{t : v_t != 0}`` (0 when no step needs adjusting). The PyTorch
 twin used in training (``models/training/scl.py``) implements the same definition.
 """
@@ -58,16 +58,20 @@ def ego_boxes(traj: np.ndarray, size: tuple[float, float], center_offset: float)
     return out
 
 
-def _transform(box: np.ndarray) -> fcl.Transform:
-    """The pose of a box row: its centre, and its yaw as a quaternion about z (python floats:
-    numpy scalars and a 3x3 matrix took twice as long, and a frame makes a few dozen)."""
+def _place(obj: fcl.CollisionObject, box: np.ndarray, t: np.ndarray, q: np.ndarray) -> None:
+    """Move ``obj`` to box row ``box``: its centre and its yaw as a quaternion about z, written
+    into ``t [3]`` and ``q [4]`` (reused by a pool: cheaper than a new ``fcl.Transform``)."""
     half = 0.5 * float(box[2])
-    return fcl.Transform([math.cos(half), 0.0, 0.0, math.sin(half)], [float(box[0]), float(box[1]), 0.0])
+    t[0], t[1], q[0], q[3] = box[0], box[1], math.cos(half), math.sin(half)
+    obj.setTranslation(t)
+    obj.setQuatRotation(q)
 
 
 def box_object(box: np.ndarray) -> fcl.CollisionObject:
     """A new fcl object for one box row ``(x, y, yaw, length, width)``."""
-    return fcl.CollisionObject(fcl.Box(box[3], box[4], _PRISM_HEIGHT), _transform(box))
+    obj = fcl.CollisionObject(fcl.Box(box[3], box[4], _PRISM_HEIGHT), fcl.Transform())
+    _place(obj, box, np.zeros(3), np.zeros(4))
+    return obj
 
 
 class BoxPool:
@@ -82,7 +86,7 @@ class BoxPool:
     def __init__(self):
         self._items: list[tuple[fcl.Box, fcl.CollisionObject]] = []
         self._used = 0
-        self._translation, self._quaternion = np.zeros(3), np.zeros(4)  # reused: cheaper than a Transform
+        self._translation, self._quaternion = np.zeros(3), np.zeros(4)  # reused by every placement
 
     def reset(self) -> None:
         self._used = 0
@@ -95,10 +99,7 @@ class BoxPool:
         self._used += 1
         geom.side = (float(box[3]), float(box[4]), _PRISM_HEIGHT)
         geom.computeLocalAABB()
-        t, q, half = self._translation, self._quaternion, 0.5 * float(box[2])
-        t[0], t[1], q[0], q[3] = box[0], box[1], math.cos(half), math.sin(half)  # yaw about z
-        obj.setTranslation(t)
-        obj.setQuatRotation(q)
+        _place(obj, box, self._translation, self._quaternion)
         return obj
 
 
@@ -151,8 +152,6 @@ class EgoObjects:
 
 
 _NEAR_SLACK = 1e-6  # m: boxes that touch to rounding count as near (fcl decides)
-
-
 _REFINE_BELOW = 1.0  # m: bounding circles closer than this get the separating-axis gap
 
 
