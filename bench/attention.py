@@ -23,6 +23,7 @@ import contextlib
 import io
 import json
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -88,8 +89,10 @@ def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int 
     for name, fn in (("ort-attention", sdpa), ("ort-attention-blocked", masked_attention)):
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "attention.onnx"
-            with contextlib.redirect_stdout(io.StringIO()), quiet_logs("torch.onnx", "onnxscript"):
-                torch.onnx.export(Graph(fn), (tq, tk, tv, tkeep), str(path), dynamo=True,
+            with contextlib.redirect_stdout(io.StringIO()), quiet_logs("torch.onnx", "onnxscript"), \
+                    warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the exporter's deprecation notices
+                torch.onnx.export(Graph(fn).eval(), (tq, tk, tv, tkeep), str(path), dynamo=True,
                                   opset_version=DEFAULT_OPSET, verbose=False)
             sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         feeds = dict(zip([i.name for i in sess.get_inputs()], (q, k, v, keep)))

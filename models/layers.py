@@ -16,8 +16,9 @@ from torch import nn
 MASKED = -1e9  # additive attention bias of a masked key
 # Exported graphs split an attention of more than 2 * QUERY_BLOCK queries over as many keys
 # (the dreamer's self-attentions) into blocks of QUERY_BLOCK query rows: onnxruntime's
-# Attention kernel holds every head's full score matrix, and in blocks it runs faster with a
-# fraction of the memory at 1,001 tokens (``python -m sparseworld.bench.attention``). Few keys
+# Attention kernel holds every head's full score matrix, and in blocks it needs a fraction of
+# the memory at 1,001 tokens and ran faster on the earlier Xeon (on the AVX2 EPYC: within the
+# noise; ``python -m sparseworld.bench.attention``). Few keys
 # (the planners' top-k attentions) gain nothing from blocks. PyTorch's fused kernel is not blocked.
 QUERY_BLOCK = 256
 
