@@ -21,7 +21,7 @@ from .config import ModelConfig
 from .contracts import CONTRACTS
 from .geometry import invert_pose, transform_anchors
 from .manifest import FAST_STAGES
-from .spec import AGENT_ANCHOR_DIM
+from .spec import AGENT_ANCHOR_DIM, ANCHOR_VXY, ANCHOR_XY
 
 # the dreamer and FMP outputs with an agent axis (axis 1, per the contracts): expanded to every slot
 _CARRIED = tuple(t.name for stage in FAST_STAGES for t in CONTRACTS[stage].outputs if len(t.shape) > 1 and t.shape[1] == "A")
@@ -31,7 +31,7 @@ def gia_carry(anchors: np.ndarray, motion: np.ndarray, dt: float) -> np.ndarray:
     """Agent anchors ``[A, 11]`` advanced by their velocity over dt and expressed in the next ego
     frame ``motion = (dx, dy, dyaw)`` (Global Instance Alignment alone, float64)."""
     moved = np.array(anchors, dtype=np.float64)
-    moved[:, 0:2] += moved[:, 8:10] * dt
+    moved[:, ANCHOR_XY] += moved[:, ANCHOR_VXY] * dt
     return transform_anchors(moved, invert_pose(np.asarray(motion, dtype=np.float64)))
 
 

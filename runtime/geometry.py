@@ -8,12 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .spec import AGENT_ANCHOR_FIELDS
-
-_X, _SIN, _VX = (AGENT_ANCHOR_FIELDS.index(k) for k in ("x", "sin_yaw", "vx"))
-assert AGENT_ANCHOR_FIELDS[_X + 1] == "y" and AGENT_ANCHOR_FIELDS[_SIN + 1] == "cos_yaw" \
-    and AGENT_ANCHOR_FIELDS[_VX + 1] == "vy"  # each pair is a contiguous slice
-_XY, _SIN_COS, _VXY = slice(_X, _X + 2), slice(_SIN, _SIN + 2), slice(_VX, _VX + 2)
+from .spec import ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XY
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
@@ -76,10 +71,10 @@ def transform_anchors(anchors: np.ndarray, pose: np.ndarray, out: np.ndarray | N
     out[...] = src  # sizes, heights, vz
     pose = np.asarray(pose, dtype=np.float64)
     rot = rotation(pose[2])
-    np.matmul(src[..., _XY], rot.T, out=out[..., _XY])
-    _translate(out[..., _XY], pose)
-    np.matmul(src[..., _SIN_COS], rot, out=out[..., _SIN_COS])  # (sin, cos)(yaw + dyaw)
-    np.matmul(src[..., _VXY], rot.T, out=out[..., _VXY])
+    np.matmul(src[..., ANCHOR_XY], rot.T, out=out[..., ANCHOR_XY])
+    _translate(out[..., ANCHOR_XY], pose)
+    np.matmul(src[..., ANCHOR_SIN_COS], rot, out=out[..., ANCHOR_SIN_COS])  # (sin, cos)(yaw + dyaw)
+    np.matmul(src[..., ANCHOR_VXY], rot.T, out=out[..., ANCHOR_VXY])
     return out
 
 

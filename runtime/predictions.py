@@ -32,7 +32,8 @@ import numpy as np
 
 from .errors import SparseWorldError
 from .frames import AgentSet, MapSet
-from .spec import AGENT_ANCHOR_DIM, AGENT_ANCHOR_FIELDS, FORECAST_STEPS, KEYFRAME_DT, MOTION_STEPS, PLAN_STEPS
+from .spec import (AGENT_ANCHOR_DIM, ANCHOR_LOG_SIZE, ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XY, FORECAST_STEPS,
+                   KEYFRAME_DT, MOTION_STEPS, PLAN_STEPS)
 
 # The ego plan candidates of the model, in this order: the baseline head's plan, the plan of
 # the Future Motion Planner, the refined plan, and the one Adaptive Trajectory Selection picks.
@@ -91,12 +92,6 @@ def at_horizon(now, future, h: int):
     return now if h == 0 else unstack(future, h - 1)
 
 
-_XY = [AGENT_ANCHOR_FIELDS.index(k) for k in ("x", "y")]
-_LOG_SIZE = [AGENT_ANCHOR_FIELDS.index(k) for k in ("log_l", "log_w", "log_h")]
-_SIN, _COS = AGENT_ANCHOR_FIELDS.index("sin_yaw"), AGENT_ANCHOR_FIELDS.index("cos_yaw")
-_VXY = [AGENT_ANCHOR_FIELDS.index(k) for k in ("vx", "vy")]
-
-
 @dataclass
 class Boxes:
     """Agent anchors decoded into BEV boxes (float64)."""
@@ -110,7 +105,9 @@ class Boxes:
 def decode_boxes(anchors: np.ndarray) -> Boxes:
     """SparseDrive 11-d anchors ``[..., 11]`` -> centre, size, yaw, velocity."""
     a = np.asarray(anchors, dtype=np.float64)
-    return Boxes(a[..., _XY], np.exp(a[..., _LOG_SIZE]), np.arctan2(a[..., _SIN], a[..., _COS]), a[..., _VXY])
+    sin_cos = a[..., ANCHOR_SIN_COS]
+    return Boxes(a[..., ANCHOR_XY].copy(), np.exp(a[..., ANCHOR_LOG_SIZE]),
+                 np.arctan2(sin_cos[..., 0], sin_cos[..., 1]), a[..., ANCHOR_VXY].copy())
 
 
 def plan_from(**candidates: np.ndarray) -> EgoPlan:

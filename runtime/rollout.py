@@ -175,7 +175,8 @@ class Pipeline:
             tokens, step_features, rollout_mask = None, features, token_mask
         agent_mask = state["agent_mask"]
         self.rollout.seed(self.history, tokens)
-        self.history.push(features, frame.agents.anchors, frame.map.points, token_mask, frame.agents.track_id, pose, now)
+        self.history.push(features, frame.agents.anchors, frame.map.points, token_mask, frame.agents.track_id, pose,
+                          now)
         self.last_time = now
 
         action, status = base["action"], ego_status(frame)[None]

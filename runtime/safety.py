@@ -12,7 +12,8 @@ translation) and ``n_k`` the unit vector pushing the ego away (disjoint: from th
 nearest point to the ego's; overlapping: against the contact normal). fcl's signed-distance
 query is not used for overlaps: its EPA witness points vary with the process's heap state
 (by ~1e-13 m where faces are parallel), which made identical runtimes differ bitwise.
-Then ``v_t = sum_{k: d_k < theta} (theta - d_k) n_k`` — the first-order minimum perturbation that puts the ego at least theta from every agent — and
+Then ``v_t = sum_{k: d_k < theta} (theta - d_k) n_k`` — the first-order minimum
+perturbation that puts the ego at least theta from every agent — and
 ``SCL = sum_t ||v_t|| / #{t : v_t != 0}`` (0 when no step needs adjusting). The PyTorch
 twin used in training (``models/training/scl.py``) implements the same definition.
 """

@@ -28,6 +28,7 @@ import numpy as np
 
 from .safety import (THETA, BoxPool, EgoObjects, Obstacles, collisions, ego_boxes, scl, separations,
                      trajectory_headings)
+from .spec import ANCHOR_LOG_SIZE, ANCHOR_SIN_COS, ANCHOR_XY
 
 CANDIDATES = ("base", "future", "refined")
 TIE_ORDER = ("refined", "base", "future")
@@ -64,9 +65,10 @@ def forecast_boxes(motions: list[tuple[np.ndarray, np.ndarray]], anchors: np.nda
     boxes = np.empty((len(motions), steps, len(keep), 5))  # [F, P, n, 5]
     for f, (motion, score_) in enumerate(motions):
         boxes[f, :, :, :2] = motion[keep, score_[keep].argmax(-1), :steps].transpose(1, 0, 2)
-    yaw = trajectory_headings(boxes[..., :2].transpose(0, 2, 1, 3), a[:, :2], np.arctan2(a[:, 6], a[:, 7]))
+    sin, cos = a[:, ANCHOR_SIN_COS].T
+    yaw = trajectory_headings(boxes[..., :2].transpose(0, 2, 1, 3), a[:, ANCHOR_XY], np.arctan2(sin, cos))
     boxes[..., 2] = yaw.transpose(0, 2, 1)
-    boxes[..., 3:] = np.exp(a[:, 3:5])
+    boxes[..., 3:] = np.exp(a[:, ANCHOR_LOG_SIZE][:, :2])  # length, width
     occupied = np.ones((steps, len(keep)), bool)
     return [(b, occupied) for b in boxes]
 

@@ -18,6 +18,20 @@ MAP_POINTS = 20  # points per map polyline -> 40-d map anchors
 AGENT_ANCHOR_FIELDS = ("x", "y", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw", "vx", "vy", "vz")
 AGENT_ANCHOR_DIM = len(AGENT_ANCHOR_FIELDS)
 
+
+def _fields(*names: str) -> slice:
+    """The slice of the consecutive agent-anchor fields ``names``."""
+    i = AGENT_ANCHOR_FIELDS.index(names[0])
+    if AGENT_ANCHOR_FIELDS[i:i + len(names)] != names:
+        raise ValueError(f"agent anchor fields {names} are not consecutive in {AGENT_ANCHOR_FIELDS}")
+    return slice(i, i + len(names))
+
+
+ANCHOR_XY = _fields("x", "y")
+ANCHOR_LOG_SIZE = _fields("log_l", "log_w", "log_h")
+ANCHOR_SIN_COS = _fields("sin_yaw", "cos_yaw")
+ANCHOR_VXY = _fields("vx", "vy")
+
 # Agent classes (ScenarioNet track types, in this order).
 AGENT_CLASSES = ("VEHICLE", "PEDESTRIAN", "CYCLIST", "TRAFFIC_CONE", "TRAFFIC_BARRIER", "OTHER")
 

@@ -24,12 +24,9 @@ from sparseworld.runtime.errors import FrameError
 from sparseworld.runtime.frames import AgentSet, Frame, MapSet, stack_sets
 from sparseworld.runtime.geometry import to_parent, transform_anchors
 from sparseworld.runtime.predictions import MotionForecast, Prediction, decode_boxes, plan_from
-from sparseworld.runtime.spec import AGENT_ANCHOR_FIELDS, FORECAST_STEPS, KEYFRAME_DT, MOTION_STEPS, PLAN_STEPS
+from sparseworld.runtime.spec import ANCHOR_XY, FORECAST_STEPS, KEYFRAME_DT, MOTION_STEPS, PLAN_STEPS
 
 Predictor = Callable[[Frame], Prediction]
-
-_XY = [AGENT_ANCHOR_FIELDS.index("x"), AGENT_ANCHOR_FIELDS.index("y")]
-
 
 def copy_paste(frame: Frame) -> Prediction:
     poses = _future_poses(frame)
@@ -46,7 +43,7 @@ def projection(frame: Frame) -> Prediction:
 def constant_velocity(frame: Frame) -> Prediction:
     def advance(anchors: np.ndarray, h: int) -> np.ndarray:
         out = anchors.astype(np.float64)
-        out[:, _XY] += decode_boxes(anchors).velocity * KEYFRAME_DT * (h + 1)
+        out[:, ANCHOR_XY] += decode_boxes(anchors).velocity * KEYFRAME_DT * (h + 1)
         return out
 
     agents = [_moved_agents(frame.agents, advance, h) for h in range(FORECAST_STEPS)]
