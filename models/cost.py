@@ -93,11 +93,11 @@ def _planning_refiner(cfg: ModelConfig) -> int:
 
 def stage_flops(cfg: ModelConfig) -> dict[str, int]:
     """Analytic FLOPs of one forward pass (batch 1) of each stage."""
-    planner = _core(cfg, cfg.planner_layers, cfg.cache_frames) + _motion_head(cfg) + _plan_head(cfg)
+    planner = _core(cfg, cfg.planner_layers, cfg.cache_frames) + _plan_head(cfg)
     return {
-        "baseline_head": _encoder(cfg) + planner,
+        "baseline_head": _encoder(cfg) + planner + _motion_head(cfg),
         "dreamer_step": _dreamer(cfg),
-        "future_planner": planner,
+        "future_planner": planner,  # its motion head is a training-only auxiliary
         "motion_refiner": _core(cfg, cfg.refiner_layers, cfg.future_steps) + _motion_head(cfg),
         "planning_refiner": _planning_refiner(cfg),
     }

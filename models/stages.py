@@ -57,7 +57,13 @@ class BaselineHead(Stage):
 
 
 class FuturePlanner(Stage):
-    """The Future Motion Planner: the motion planner (own weights) on predicted instances."""
+    """The Future Motion Planner: the motion planner (own weights) on predicted instances.
+
+    Its forward gives features and plans (the contract): at inference only the plan, as the next
+    action condition, is used. ``motion`` is an auxiliary head that training applies to the
+    returned agent features (it supervises them with the agents' recorded futures); the exported
+    graph leaves it out.
+    """
 
     name = "future_planner"
 
@@ -73,7 +79,7 @@ class FuturePlanner(Stage):
         x = self.core(agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
                       map_mask, ego_feature, ego_status, past_feature, past_agent_anchor, past_mask)
         agent_f, map_f, ego_f = _split(x, self.cfg)
-        return (agent_f, map_f, ego_f, *self.motion(agent_f, agent_anchor), *self.plan(ego_f, ego_status, command))
+        return (agent_f, map_f, ego_f, *self.plan(ego_f, ego_status, command))
 
 
 class DreamerStep(Stage):

@@ -177,9 +177,10 @@ CONTRACTS: dict[str, StageContract] = {
          _t("next_map_score", "B M".split(), "float32", "forecast map confidence in [0, 1]"),
          _t("next_ego_feature", "B D".split(), "float32", "forecast ego feature"))),
     "future_planner": StageContract(
-        "future_planner", "Future Motion Planner: the motion planner (own weights) on predicted instances",
+        "future_planner", "Future Motion Planner: the motion planner (own weights) on predicted instances; "
+        "gives the next action condition (its motion head is a training-only auxiliary, not exported)",
         _instances("ego(t)", "predicted", features=True) + (_STATUS, _COMMAND) + _HISTORY,
-        _PLANNER_FEATURES + _motion_outputs("future") + _plan_outputs("future")),
+        _PLANNER_FEATURES + _plan_outputs("future")),
     "motion_refiner": StageContract(
         "motion_refiner", "motion prediction re-run with the future instances as temporal context",
         _instances("ego(t)", "current", features=True) + (_STATUS,) + _FUTURE + (

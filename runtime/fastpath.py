@@ -7,9 +7,8 @@ order kept). The f-step rollout then runs in K-slot space: its state, its rollou
 (same weights). Each step's outputs are expanded back to every slot once
 (:meth:`TopKSlots.expand`): occupied slots left out are carried forward by Global Instance
 Alignment alone (constant velocity and ego motion, on the host in float64; empty slots keep
-their padding), their features and scores stay as they were, and the FMP gives them no
-motion of their own (their motion holds their position). Export validates this path at task
-level.
+their padding) and their features and scores stay as they were. Export validates this path at
+task level.
 """
 from __future__ import annotations
 
@@ -91,14 +90,12 @@ class TopKSlots:
         """Rollout step ``j``'s outputs (dreamer and FMP, K slots; ``features [K + M + 1, D]``) for every
         slot: the kept ones from ``step``, the others carried (:attr:`carried`; ``feature [A, D]`` and
         ``score [A]``: the current frame's). ``tokens [N, D]``: where the step's tokens for every slot go."""
-        a, modes = self.cfg.num_agents, self.cfg.motion_modes
+        a = self.cfg.num_agents
         full = {name: buf[j] for name, buf in self._full.items()}
         full["planner_agent_feature"] = tokens[None, :a]
         full["next_agent_anchor"][0] = self.carried
         full["next_agent_feature"][0] = full["planner_agent_feature"][0] = feature
         full["next_agent_score"][0] = score
-        full["motion"][0] = self.carried[:, None, None, 0:2]  # no motion of their own: they hold their position
-        full["motion_score"][0] = 1.0 / modes
         out = dict(step)
         for name in _CARRIED:
             full[name][:, top] = step[name]

@@ -307,8 +307,6 @@ def test_fast_path_carries_left_out_slots_at_constant_velocity(tiny_artifacts):
         np.testing.assert_allclose(r.forecast_agent_anchor[j, left, 6:10], a.anchors[left, 6:10], atol=1e-5)
         np.testing.assert_array_equal(r.future[j]["next_agent_feature"][0, left], r.base["planner_agent_feature"][0, left])
         np.testing.assert_array_equal(r.future[j]["next_agent_score"][0, left], a.score[left])
-        held = r.future[j]["next_agent_anchor"][0, left, None, None, :2]  # no motion of their own: they hold
-        np.testing.assert_array_equal(r.future[j]["motion"][0, left], np.broadcast_to(held, (len(left), *r.future[j]["motion"].shape[2:])))
         assert r.future[j]["features"].shape == (N, D)
 
 

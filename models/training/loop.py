@@ -374,6 +374,8 @@ def rollout(stages, cfg: ModelConfig, batch: dict, base: dict, streams: Streams,
                                  "map_feature", "map_score", "map_mask", "ego_feature")],
             torch.from_numpy(status), batch["command"], past["past_feature"], past["past_agent_anchor"],
             past["past_mask"])))
+        # the FMP's auxiliary motion head (training only) on the agent features it returned
+        plan["motion"], plan["motion_score"] = fmp.motion(plan["planner_agent_feature"], state["agent_anchor"])
         state.update(agent_feature=plan["planner_agent_feature"], map_feature=plan["planner_map_feature"],
                      ego_feature=plan["planner_ego_feature"])
         tokens = _tokens(plan["planner_agent_feature"], plan["planner_map_feature"], plan["planner_ego_feature"])
