@@ -16,10 +16,12 @@ from pathlib import Path
 from sparseworld.bench.measure import stats
 from sparseworld.bench.worker import BACKENDS
 
-DEFAULT_BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-arena", "runtime-fast",
-                    "dense-runtime")
+DEFAULT_BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-no-arena",
+                    "runtime-fp32-arena", "runtime-fast", "dense-runtime")
 LABELS = {"pytorch-eager": "PyTorch eager fp32", "pytorch-compile-bf16": "PyTorch torch.compile + bf16 autocast",
-          "runtime-fp32": "runtime fp32 (onnxruntime)", "runtime-fp32-arena": "runtime fp32, arena + memory patterns on",
+          "runtime-fp32": "runtime fp32 (onnxruntime, one shared arena)",
+          "runtime-fp32-no-arena": "runtime fp32, arena off",
+          "runtime-fp32-arena": "runtime fp32, an arena per stage + memory patterns",
           "runtime-fast": "runtime fast path (int8 + top-K)", "dense-runtime": "dense occupancy reference (runtime)"}
 
 
@@ -28,7 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "bench", help="the paper's efficiency table, measured on this machine",
         description="Measure memory (IM: peak RSS per process), the baseline head (IPT), the 4-frame generation "
                     "(IGT: Sparse Dreamer + FMP per step, cache updates included), refiners, ATS and the whole "
-                    "frame for PyTorch eager, torch.compile + bf16, the runtime (fp32 with the arena off and on, fast path) and a "
+                    "frame for PyTorch eager, torch.compile + bf16, the runtime (fp32 with one shared arena, the arena off, an arena per stage; fast path) and a "
                     "dense occupancy reference, each in its own process; the machine's matmul peaks and achieved "
                     "GFLOP/s; sweeps over agent slots, horizon, cached frames and threads. Export the artifacts "
                     "first: sparseworld export --config paper --random-init --precision int8 --fast-topk 300 --out DIR. "
@@ -161,7 +163,7 @@ def roofline(results: dict, flops: dict, fast_flops: dict | None, peaks: dict, b
     the bf16 path gets no percentage."""
     out = {}
     peak_of = {"pytorch-eager": "torch_fp32", "pytorch-compile-bf16": "torch_bf16", "runtime-fp32": "ort_fp32",
-               "runtime-fp32-arena": "ort_fp32", "runtime-fast": "ort_int8"}
+               "runtime-fp32-no-arena": "ort_fp32", "runtime-fp32-arena": "ort_fp32", "runtime-fast": "ort_int8"}
     for backend, r in results.items():
         if "error" in r or "dreamer_call" not in r["latency_ms"]:
             continue

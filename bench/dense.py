@@ -100,7 +100,7 @@ def dense_flops(cfg: ModelConfig) -> int:
 class DenseRollout:
     """f steps of the dense forecaster by onnxruntime, the token cache rolled on the host."""
 
-    def __init__(self, path: Path, cfg: ModelConfig, threads: int, arena: bool = False):
+    def __init__(self, path: Path, cfg: ModelConfig, threads: int, arena: str = "shared"):
         import onnxruntime as ort
 
         from sparseworld.runtime.sessions import session_options

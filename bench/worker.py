@@ -5,8 +5,9 @@ Backends (all run the same frame loop and trajectory selection, ``runtime.runtim
 - ``pytorch-eager``: the ``models/`` code, fp32;
 - ``pytorch-compile-bf16``: each stage ``torch.compile``d with frozen weights (inductor
   freezing) under bf16 autocast, PyTorch's best CPU path (AMX bf16 here);
-- ``runtime-fp32`` / ``runtime-fp32-arena``: onnxruntime, fp32, the runtime's default (memory
-  arena and memory patterns off) / with both on;
+- ``runtime-fp32`` / ``-no-arena`` / ``-arena``: onnxruntime, fp32, the runtime's default (one
+  memory arena shared by the stages) / the arena off / an arena per stage with memory patterns
+  (``runtime.sessions.ARENA_MODES``);
 - ``runtime-fast``: onnxruntime, the int8 graphs and the top-K fast path;
 - ``dense-runtime``: the dense occupancy reference (``bench/dense.py``, ``dense.onnx`` in the
   artifacts folder given), f steps per frame by onnxruntime.
@@ -25,8 +26,9 @@ from pathlib import Path
 
 from sparseworld.bench.measure import peak_rss_mb, rss_mb
 
-BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-arena", "runtime-fast",
-            "dense-runtime")
+BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-no-arena", "runtime-fp32-arena",
+            "runtime-fast", "dense-runtime")
+ARENA_OF = {"runtime-fp32-no-arena": "off", "runtime-fp32-arena": "session"}  # the others: the default, "shared"
 
 
 class CompiledRunner:
@@ -70,7 +72,7 @@ def make_runtime(backend: str, artifacts: Path, threads: int):
     if backend.startswith("runtime"):
         fast = backend == "runtime-fast"
         return Runtime.from_artifacts(artifacts, threads=threads, precision="int8" if fast else "fp32",
-                                      arena=backend == "runtime-fp32-arena", fast_path=fast)
+                                      arena=ARENA_OF.get(backend, "shared"), fast_path=fast)
     import torch
 
     torch.set_num_threads(threads)

@@ -103,12 +103,13 @@ class Runtime:
 
     @classmethod
     def from_artifacts(cls, path: str | Path, threads: int | None = None, precision: str = "fp32",
-                       arena: bool = False, fast_path: bool = False) -> "Runtime":
+                       arena: str = "shared", fast_path: bool = False) -> "Runtime":
         """Load exported artifacts: the manifest and every file are checked before any session starts.
 
         ``precision="int8"`` runs the quantized heavy stages; ``fast_path=True`` runs the dreamer
         and FMP on the top-K agent slots (both only if the export made and validated them);
-        ``arena=True`` turns on onnxruntime's memory arena and memory patterns (more memory).
+        ``arena`` says where onnxruntime keeps intermediate tensors (``sessions.ARENA_MODES``:
+        "shared", one arena for every stage, the default and leanest; "off"; "session").
         """
         manifest = load_manifest(path)
         runner = OrtRunner(manifest, precision, threads, arena, fast=fast_path)

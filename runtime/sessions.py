@@ -11,20 +11,43 @@ from .manifest import FAST_STAGES, Manifest
 _ORT_TYPES = {"float32": "tensor(float)", "int64": "tensor(int64)", "bool": "tensor(bool)"}
 
 
-def session_options(threads: int | None = None, arena: bool = False) -> ort.SessionOptions:
+# onnxruntime memory for the stages' intermediate tensors: "shared" (default) one arena in
+# onnxruntime's environment that every stage session allocates from, "off" malloc per tensor,
+# "session" each session's own arena with memory patterns (onnxruntime's own default)
+ARENA_MODES = ("shared", "off", "session")
+_shared_arena: list[bool] = []  # registered in this process
+
+
+def _register_shared_arena() -> None:
+    """Register the shared CPU arena with onnxruntime's environment, once per process; only
+    sessions created with ``session.use_env_allocators`` use it."""
+    if not _shared_arena:
+        info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+        ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, -1, -1, -1))  # onnxruntime's arena defaults
+        _shared_arena.append(True)
+
+
+def session_options(threads: int | None = None, arena: str = "shared") -> ort.SessionOptions:
     """Sequential execution, full graph optimisation, ``threads`` intra-op threads (None: all cores).
 
-    ``arena``: onnxruntime's CPU memory arena and memory-pattern planning. Off by default:
-    measured on the paper config (``sparseworld bench``, runtime-fp32 against runtime-fp32-arena)
-    it about halves the peak resident memory at no measurable latency cost.
+    ``arena`` (one of ``ARENA_MODES``): where intermediate tensors live. Measured on the paper
+    config (``sparseworld bench``: runtime-fp32, -no-arena and -arena): one arena shared by the
+    stages has the lowest peak memory and no latency cost; malloc per tensor leaves the freed
+    tensors of one stage as heap holes the next cannot always reuse; per-session arenas with
+    memory patterns each keep their stage's peak.
     """
+    if arena not in ARENA_MODES:
+        raise ValueError(f"arena must be one of {ARENA_MODES}, got {arena!r}")
     opts = ort.SessionOptions()
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.intra_op_num_threads = threads or 0
     opts.inter_op_num_threads = 1
-    opts.enable_cpu_mem_arena = arena
-    opts.enable_mem_pattern = arena
+    opts.enable_cpu_mem_arena = arena != "off"
+    opts.enable_mem_pattern = arena == "session"
+    if arena == "shared":
+        _register_shared_arena()
+        opts.add_session_config_entry("session.use_env_allocators", "1")
     opts.log_severity_level = 3
     # denormals flushed to zero: masked attention keys (bias -1e9) otherwise drive the int8 and
     # fp32 kernels into slow denormal arithmetic
@@ -38,7 +61,7 @@ def session_options(threads: int | None = None, arena: bool = False) -> ort.Sess
 class OrtRunner:
     """One onnxruntime session per stage; a stage without a graph of ``precision`` falls back to fp32."""
 
-    def __init__(self, manifest: Manifest, precision: str = "fp32", threads: int | None = None, arena: bool = False,
+    def __init__(self, manifest: Manifest, precision: str = "fp32", threads: int | None = None, arena: str = "shared",
                  fast: bool = False):
         """``fast``: the dreamer and FMP graphs of the fast path (top-K agent slots; see fastpath.py)."""
         where = manifest.folder / "manifest.json"

@@ -38,9 +38,10 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     folder = tiny_artifacts[0]
     out = tmp_path / "bench"
     assert main(["bench", "--artifacts", str(folder), "--out", str(out), "--frames", "2", "--warmup", "1",
-                 "--no-sweeps", "--backends", "pytorch-eager", "runtime-fp32", "runtime-fp32-arena"]) == 0
+                 "--no-sweeps", "--backends", "pytorch-eager", "runtime-fp32", "runtime-fp32-no-arena",
+                 "runtime-fp32-arena"]) == 0
     report = json.loads((out / "bench.json").read_text())
-    for backend in ("pytorch-eager", "runtime-fp32", "runtime-fp32-arena"):
+    for backend in ("pytorch-eager", "runtime-fp32", "runtime-fp32-no-arena", "runtime-fp32-arena"):
         r = report["results"][backend]
         assert "error" not in r, r
         assert r["latency_ms"]["IGT"]["n"] == 2 and r["latency_ms"]["IGT"]["p50"] > 0

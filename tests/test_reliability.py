@@ -353,6 +353,31 @@ def test_independent_runtimes_in_one_process_match_one_alone(tiny_artifacts, fra
     assert [results[i] for i in range(len(runtimes))] == [alone] * len(runtimes)
 
 
+def test_every_arena_mode_gives_the_same_rollout(tiny_artifacts, frames):
+    from sparseworld.runtime.runtime import Runtime
+    from sparseworld.runtime.sessions import ARENA_MODES
+
+    alone = _run(_runtime(tiny_artifacts[0]), frames[:3])  # the default: one arena shared by the stages
+    for arena in ARENA_MODES:
+        assert _run(Runtime.from_artifacts(tiny_artifacts[0], threads=1, arena=arena), frames[:3]) == alone, arena
+    with pytest.raises(ValueError, match=r"arena must be one of \('shared', 'off', 'session'\), got True"):
+        Runtime.from_artifacts(tiny_artifacts[0], arena=True)
+
+
+def test_session_options_of_each_arena_mode():
+    from sparseworld.runtime.sessions import session_options
+
+    for arena, on, pattern, env in (("shared", True, False, True), ("off", False, False, False),
+                                    ("session", True, True, False)):
+        o = session_options(1, arena)
+        assert (o.enable_cpu_mem_arena, o.enable_mem_pattern) == (on, pattern), arena
+        if env:
+            assert o.get_session_config_entry("session.use_env_allocators") == "1"
+        else:
+            with pytest.raises(RuntimeError, match="does not have configuration"):
+                o.get_session_config_entry("session.use_env_allocators")
+
+
 _DETERMINISM = """
 import hashlib, sys
 import numpy as np
