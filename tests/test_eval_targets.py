@@ -49,3 +49,13 @@ def test_the_selected_plan_is_checked_too_when_reported():
     found = [t for t in check_targets(_methods(0.9, 0.15, plan)) if "plan" in t["target"]]
     assert [t["passed"] for t in found] == [False, True]
     assert "ATS-selected" in found[1]["target"] and "1.00% selected vs 2.00% base" in found[1]["detail"]
+
+
+def test_the_sample_sizes_behind_the_rates_are_given():
+    plan = _plan(0.02, 0.01, 1.0, 1.0)
+    plan["base"]["frames"] = 54
+    methods = _methods(0.9, 0.15, plan)
+    methods["eager"]["base_motion"]["car"]["num_gt"] = 816
+    found = check_targets(methods)
+    assert found[1]["detail"].endswith("0.150 refined vs 0.200 base (816 agents)")
+    assert found[2]["detail"].endswith("(54 frames)")

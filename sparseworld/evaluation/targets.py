@@ -62,10 +62,16 @@ def _forecast(name: str, m: dict, refs: dict) -> dict:
 
 def _motion(name: str, refined: dict, base: dict) -> dict:
     groups = [g for g in refined if refined[g] and base.get(g)]
-    parts = [f"{g} MR {refined[g]['MR']:.3f} refined vs {base[g]['MR']:.3f} base" for g in groups]
+    parts = [f"{g} MR {refined[g]['MR']:.3f} refined vs {base[g]['MR']:.3f} base{_count(base[g], 'num_gt', 'agents')}"
+             for g in groups]
     passed = bool(groups) and all(refined[g]["MR"] < base[g]["MR"] for g in groups)
     return {"method": name, "target": "refined motion misses less than the baseline head's",
             "passed": passed, "detail": "; ".join(parts)}
+
+
+def _count(metrics: dict, key: str, what: str) -> str:
+    """The sample size behind a rate (small sets move it in large steps), when the metrics carry it."""
+    return f" ({metrics[key]} {what})" if key in metrics else ""
 
 
 _PLAN_TARGETS = {"refined": "the planning refiner (trained with SCL)", "selected": "the ATS-selected plan (SCL at inference)"}
@@ -79,5 +85,6 @@ def _planning(name: str, plan: dict, cand: str) -> dict:
     detail = "; ".join(f"{p.split('_')[1]} collisions {100 * r:.2f}% {cand} vs {100 * b:.2f}% base"
                        for p, (r, b) in cols.items())
     detail += f"; L2 {other['L2']['avg']:.2f} m vs {base['L2']['avg']:.2f} m ({l2_ratio:.3f}x, at most {L2_ALLOWANCE}x)"
+    detail += _count(base, "frames", "frames")
     return {"method": name, "target": f"{_PLAN_TARGETS[cand]} collides less than the base trajectory without "
             "raising L2 more than 5%", "passed": passed, "detail": detail}
