@@ -57,5 +57,5 @@ def test_the_sample_sizes_behind_the_rates_are_given():
     methods = _methods(0.9, 0.15, plan)
     methods["eager"]["base_motion"]["car"]["num_gt"] = 816
     found = check_targets(methods)
-    assert found[1]["detail"].endswith("0.150 refined vs 0.200 base (816 agents)")
-    assert found[2]["detail"].endswith("(54 frames)")
+    assert found[1]["detail"].endswith("0.150 refined vs 0.200 base (n = 816 agent instances)")
+    assert found[2]["detail"].endswith("(n = 54 frames)")

@@ -12,8 +12,9 @@ the references:
   the base's; the same is checked for the plan Adaptive Trajectory Selection returns (the
   SCL at inference), when the method reports one.
 
-Each target is a dict ``{"method", "target", "passed", "detail"}``; a target whose inputs
-are missing (no references, no base motion) is not listed.
+Each target is a dict ``{"method", "target", "passed", "detail"}``; the motion and planning
+details end with the sample size behind their rates (agent instances, frames). A target
+whose inputs are missing (no references, no base motion) is not listed.
 """
 from __future__ import annotations
 
@@ -62,7 +63,7 @@ def _forecast(name: str, m: dict, refs: dict) -> dict:
 
 def _motion(name: str, refined: dict, base: dict) -> dict:
     groups = [g for g in refined if refined[g] and base.get(g)]
-    parts = [f"{g} MR {refined[g]['MR']:.3f} refined vs {base[g]['MR']:.3f} base{_count(base[g], 'num_gt', 'agents')}"
+    parts = [f"{g} MR {refined[g]['MR']:.3f} refined vs {base[g]['MR']:.3f} base{_count(base[g], 'num_gt', 'agent instances')}"
              for g in groups]
     passed = bool(groups) and all(refined[g]["MR"] < base[g]["MR"] for g in groups)
     return {"method": name, "target": "refined motion misses less than the baseline head's",
@@ -71,7 +72,7 @@ def _motion(name: str, refined: dict, base: dict) -> dict:
 
 def _count(metrics: dict, key: str, what: str) -> str:
     """The sample size behind a rate (small sets move it in large steps), when the metrics carry it."""
-    return f" ({metrics[key]} {what})" if key in metrics else ""
+    return f" (n = {metrics[key]} {what})" if key in metrics else ""
 
 
 _PLAN_TARGETS = {"refined": "the planning refiner (trained with SCL)", "selected": "the ATS-selected plan (SCL at inference)"}
