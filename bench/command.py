@@ -30,7 +30,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "bench", help="the paper's efficiency table, measured on this machine",
         description="Measure memory (IM: peak RSS per process), the baseline head (IPT), the 4-frame generation "
                     "(IGT: Sparse Dreamer + FMP per step, cache updates included), refiners, ATS and the whole "
-                    "frame for PyTorch eager, torch.compile + bf16, the runtime (fp32 with one shared arena, the arena off, an arena per stage; fast path) and a "
+                    "frame for PyTorch eager, torch.compile + bf16, the runtime (fp32 with one shared arena, the "
+                    "arena off, an arena per stage; fast path) and a "
                     "dense occupancy reference, each in its own process; the machine's matmul peaks and achieved "
                     "GFLOP/s; sweeps over agent slots, horizon, cached frames and threads. Export the artifacts "
                     "first: sparseworld export --config paper --random-init --precision int8 --fast-topk 300 --out DIR. "

@@ -1,6 +1,8 @@
 """onnxruntime sessions of the exported stages, checked against the manifest at load."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import onnxruntime as ort
 
@@ -15,16 +17,14 @@ _ORT_TYPES = {"float32": "tensor(float)", "int64": "tensor(int64)", "bool": "ten
 # onnxruntime's environment that every stage session allocates from, "off" malloc per tensor,
 # "session" each session's own arena with memory patterns (onnxruntime's own default)
 ARENA_MODES = ("shared", "off", "session")
-_shared_arena: list[bool] = []  # registered in this process
 
 
+@functools.cache
 def _register_shared_arena() -> None:
     """Register the shared CPU arena with onnxruntime's environment, once per process; only
     sessions created with ``session.use_env_allocators`` use it."""
-    if not _shared_arena:
-        info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
-        ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, -1, -1, -1))  # onnxruntime's arena defaults
-        _shared_arena.append(True)
+    info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+    ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, -1, -1, -1))  # onnxruntime's arena defaults
 
 
 def session_options(threads: int | None = None, arena: str = "shared") -> ort.SessionOptions:
@@ -32,7 +32,7 @@ def session_options(threads: int | None = None, arena: str = "shared") -> ort.Se
 
     ``arena`` (one of ``ARENA_MODES``): where intermediate tensors live. Measured on the paper
     config (``sparseworld bench``: runtime-fp32, -no-arena and -arena): one arena shared by the
-    stages has the lowest peak memory and no latency cost; malloc per tensor leaves the freed
+    stages has the lowest peak memory at the same latency (within noise); malloc per tensor leaves the freed
     tensors of one stage as heap holes the next cannot always reuse; per-session arenas with
     memory patterns each keep their stage's peak.
     """

@@ -6,7 +6,7 @@ import pytest
 
 from conftest import NGSIM_TRAIN, NUSCENES_0061, synthetic_scene
 from sparseworld.runtime import FrameError, load_scene
-from sparseworld.runtime.frames import FrameConfig, build_frame, keyframe_steps
+from sparseworld.runtime.frames import build_frame, keyframe_steps
 from sparseworld.runtime.geometry import to_local
 from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.scenes import parse_scene

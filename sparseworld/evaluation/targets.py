@@ -63,8 +63,8 @@ def _forecast(name: str, m: dict, refs: dict) -> dict:
 
 def _motion(name: str, refined: dict, base: dict) -> dict:
     groups = [g for g in refined if refined[g] and base.get(g)]
-    parts = [f"{g} MR {refined[g]['MR']:.3f} refined vs {base[g]['MR']:.3f} base{_count(base[g], 'num_gt', 'agent instances')}"
-             for g in groups]
+    parts = [f"{g} MR {refined[g]['MR']:.3f} refined vs {base[g]['MR']:.3f} base"
+             + _count(base[g], "num_gt", "agent instances") for g in groups]
     passed = bool(groups) and all(refined[g]["MR"] < base[g]["MR"] for g in groups)
     return {"method": name, "target": "refined motion misses less than the baseline head's",
             "passed": passed, "detail": "; ".join(parts)}
