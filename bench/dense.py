@@ -8,7 +8,8 @@ over all tokens, temporal attention of each token over its cached frames, cross-
 on the action condition, and an FFN (3 layers, 256-d, 8 heads, FFN 1024, m = 4 cached
 frames), and a transposed convolution decodes the next occupancy. It is untrained: the
 benchmark measures cost, not accuracy. It is exported with the same exporter and run by
-the same onnxruntime session settings as the runtime.
+the same onnxruntime session settings as the runtime, in a process without torch
+(``dense_rollout.py``), as the runtime's are.
 """
 from __future__ import annotations
 
@@ -17,19 +18,16 @@ import io
 import warnings
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
+from sparseworld.bench.dense_rollout import GRID, HEIGHTS, INPUTS, OUTPUTS, PATCH, dense_inputs
 from sparseworld.export.onnx_export import quiet_logs
 from sparseworld.models.cost import attention_flops, slot_attention_flops
 from sparseworld.models.layers import FFN, AttentionBlock, slot_attention, slot_context
 from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.contracts import action_dim
 
-GRID, HEIGHTS, PATCH = 200, 16, 4
-INPUTS = ("occupancy", "past_tokens", "past_mask", "action")
-OUTPUTS = ("next_occupancy", "tokens")
 
 
 class DenseForecaster(nn.Module):
@@ -78,16 +76,6 @@ def export_dense(cfg: ModelConfig, path: Path, opset: int = 23) -> Path:
     return path
 
 
-def dense_inputs(cfg: ModelConfig) -> dict[str, np.ndarray]:
-    """One step's inputs: a random occupancy grid and an empty cache."""
-    rng = np.random.default_rng(0)
-    tokens = (GRID // PATCH) ** 2
-    return {"occupancy": (rng.random((1, HEIGHTS, GRID, GRID)) < 0.05).astype(np.float32),
-            "past_tokens": np.zeros((1, cfg.cache_frames, tokens, cfg.embed_dims), np.float32),
-            "past_mask": np.zeros((1, cfg.cache_frames, tokens), bool),
-            "action": np.zeros((1, action_dim(cfg)), np.float32)}
-
-
 def dense_flops(cfg: ModelConfig) -> int:
     """Analytic FLOPs of one dense step (matrix products, as models/cost.py counts)."""
     d, t, m = cfg.embed_dims, (GRID // PATCH) ** 2, cfg.cache_frames
@@ -95,30 +83,3 @@ def dense_flops(cfg: ModelConfig) -> int:
                  + 4 * t * d * cfg.ffn_dims)
     conv = 2 * t * HEIGHTS * PATCH * PATCH * d
     return int(2 * conv + cfg.decoder_layers * per_layer + 2 * action_dim(cfg) * d)
-
-
-class DenseRollout:
-    """f steps of the dense forecaster by onnxruntime, the token cache rolled on the host."""
-
-    def __init__(self, path: Path, cfg: ModelConfig, threads: int, arena: str = "shared"):
-        import onnxruntime as ort
-
-        from sparseworld.runtime.sessions import session_options
-        self.session = ort.InferenceSession(str(path), session_options(threads, arena),
-                                            providers=["CPUExecutionProvider"])
-        self.cfg = cfg
-        self.feeds = dense_inputs(cfg)
-
-    def step(self) -> float:
-        """One 4-frame (f) generation; returns its wall time in ms."""
-        import time
-        feeds = {k: v.copy() for k, v in self.feeds.items()}
-        t = time.perf_counter()
-        for _ in range(self.cfg.future_steps):
-            occ, tokens = self.session.run(list(OUTPUTS), feeds)
-            feeds["past_tokens"][:, :-1] = feeds["past_tokens"][:, 1:]
-            feeds["past_tokens"][:, -1] = tokens
-            feeds["past_mask"][:, :-1] = feeds["past_mask"][:, 1:]
-            feeds["past_mask"][:, -1] = True
-            feeds["occupancy"] = occ
-        return (time.perf_counter() - t) * 1e3

@@ -96,7 +96,7 @@ def frames_for(cfg, scene_path: Path, count: int):
 
 
 def measure_dense(folder: Path, frames: int, warmup: int, threads: int) -> dict:
-    from sparseworld.bench.dense import DenseRollout
+    from sparseworld.bench.dense_rollout import DenseRollout
     from sparseworld.runtime.config import get_config
 
     start_rss = rss_mb()

@@ -22,7 +22,8 @@ def test_dense_reference_flops_match_the_flop_counter():
     from torch.nn.attention import SDPBackend, sdpa_kernel
     from torch.utils.flop_counter import FlopCounterMode
 
-    from sparseworld.bench.dense import DenseForecaster, dense_flops, dense_inputs
+    from sparseworld.bench.dense import DenseForecaster, dense_flops
+    from sparseworld.bench.dense_rollout import dense_inputs
     from sparseworld.runtime.config import get_config
 
     cfg = get_config("tiny")

@@ -34,6 +34,25 @@ print("agents", frame.agents.count)
     assert int(out.stdout.split()[-1]) > 0
 
 
+def test_the_benchmark_worker_of_the_dense_reference_runs_without_torch():
+    """The dense reference's process must hold what the runtime's hold, or its memory (IM) would
+    count torch's (it did: about 225 MB)."""
+    code = BLOCK_TORCH + """
+from pathlib import Path
+from sparseworld.bench import worker
+try:  # everything up to loading the graph (a torch import would raise ImportError here)
+    worker.measure_dense(Path("/nonexistent"), 1, 0, 1)
+except ImportError:
+    raise
+except Exception as exc:
+    assert "dense.onnx" in str(exc), exc
+assert "torch" not in sys.modules
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
 def _imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text())
     names = set()
