@@ -160,5 +160,6 @@ def slot_attention(block: AttentionBlock, x: torch.Tensor, pos: torch.Tensor, se
                         (q * attn.k(key).reshape(rows, length, h, d // h)).sum(-1)], 1)  # [B*N, 1+L, H]
     bias = torch.cat([torch.zeros_like(keep[:, :1], dtype=x.dtype), torch.where(keep, 0.0, MASKED)], 1)
     p = torch.softmax(scores + bias[..., None], dim=1)[..., None]  # [B*N, 1+L, H, 1]
-    out = p[:, 0] * attn.v(x).reshape(rows, h, d // h) + (p[:, 1:] * attn.v(value).reshape(rows, length, h, d // h)).sum(1)
+    out = (p[:, 0] * attn.v(x).reshape(rows, h, d // h)
+           + (p[:, 1:] * attn.v(value).reshape(rows, length, h, d // h)).sum(1))
     return x + attn.out(out.reshape(b, n, d))

@@ -35,6 +35,22 @@ def test_dense_reference_flops_match_the_flop_counter():
     assert occ.shape == inputs[0].shape and torch.isfinite(occ).all()
 
 
+def test_memory_probe_reports_every_phase(tiny_artifacts):
+    import re
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "sparseworld.bench.memory", "--artifacts", str(tiny_artifacts[0]),
+                          "--frames", "2", "--threads", "1"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    for phase in ("interpreter", "imports", "sessions", "scene and frames"):
+        assert re.search(rf"^{phase}\s+\d+\.\d\s+\d+\.\d$", out.stdout, re.M), (phase, out.stdout)
+    frames = re.findall(r"^frame \d: peak ([\d.]+) MB \(\+([\d.]+) over the ([\d.]+) before it\)", out.stdout, re.M)
+    assert len(frames) == 2 and all(float(peak) >= float(before) for peak, _, before in frames)
+    held, used = map(float, re.search(r"glibc heap: ([\d.]+) MB held, ([\d.]+) in use", out.stdout).groups())
+    assert held >= used > 0
+
+
 def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     folder = tiny_artifacts[0]
     out = tmp_path / "bench"

@@ -1,0 +1,81 @@
+"""Where a runtime process's memory goes: ``python -m sparseworld.bench.memory --artifacts DIR``.
+
+Resident memory (MB) after each phase of the benchmark's runtime process (``bench/worker.py``):
+the interpreter, the imports (numpy, onnxruntime, python-fcl, the runtime), the stage sessions,
+the scene and its frames, then per frame the peak above the memory before it (``VmHWM``, reset
+through ``/proc/self/clear_refs``) and what stays after it; last, glibc's heap (``mallinfo2``):
+what it holds from the system and how much of that is in use (the rest is freed memory it keeps
+resident). Linux and glibc only.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+from pathlib import Path
+
+
+def _status(key: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024
+    raise KeyError(key)
+
+
+def _reset_peak() -> None:
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def glibc_heap_mb() -> tuple[float, float]:
+    """(held from the system, in use) by glibc's malloc, MB, over all its arenas."""
+    libc = ctypes.CDLL("libc.so.6")
+    libc.mallinfo2.restype = _MallInfo2
+    m = libc.mallinfo2()
+    return (m.arena + m.hblkhd) / 2**20, (m.uordblks + m.hblkhd) / 2**20
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--artifacts", type=Path, required=True, help="an export folder (e.g. out/paper)")
+    p.add_argument("--fast", action="store_true", help="the fast path (int8 + top-K) instead of fp32")
+    p.add_argument("--arena", default="shared", help="runtime.sessions.ARENA_MODES: shared (default), off, session")
+    p.add_argument("--frames", type=int, default=4)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--scene", type=Path, default=None, help="default: the benchmark's scene-0061")
+    a = p.parse_args()
+    rows = [("interpreter", _status("VmRSS"))]
+    import fcl  # noqa: F401
+    import numpy  # noqa: F401
+    import onnxruntime  # noqa: F401
+
+    from sparseworld.bench.worker import frames_for
+    from sparseworld.paths import shipped_scenes
+    from sparseworld.runtime.runtime import Runtime
+    rows.append(("imports", _status("VmRSS")))
+    rt = Runtime.from_artifacts(a.artifacts, threads=a.threads, precision="int8" if a.fast else "fp32",
+                                arena=a.arena, fast_path=a.fast)
+    rows.append(("sessions", _status("VmRSS")))
+    frames = frames_for(rt.cfg, a.scene or shipped_scenes() / "nuscenes-mini" / "sd_nuscenes_scene-0061.pkl", a.frames)
+    rt.reset()
+    rows.append(("scene and frames", _status("VmRSS")))
+    print(f"{'phase':<22} {'RSS (MB)':>9} {'added':>7}")
+    for (name, mb), prev in zip(rows, [0.0] + [r[1] for r in rows]):
+        print(f"{name:<22} {mb:9.1f} {mb - prev:7.1f}")
+    for i, frame in enumerate(frames):
+        before = _status("VmRSS")
+        _reset_peak()
+        rt.step(frame)
+        print(f"frame {i + 1}: peak {_status('VmHWM'):.1f} MB (+{_status('VmHWM') - before:.1f} over the "
+              f"{before:.1f} before it), after it {_status('VmRSS'):.1f}")
+    held, used = glibc_heap_mb()
+    print(f"glibc heap: {held:.1f} MB held, {used:.1f} in use, {held - used:.1f} freed but kept")
+
+
+if __name__ == "__main__":
+    main()
