@@ -1,20 +1,28 @@
 """``sparseworld bench``: the paper's efficiency table, measured side by side in one run.
 
 Every backend runs in its own process (``bench/worker.py``) so that one backend's memory
-does not colour another's; ratios are computed pair by pair inside the run, since this
-machine's speed drifts. Writes ``bench.json`` (every figure with units and settings),
+does not colour another's. This machine's speed drifts, so the processes stay loaded and take
+turns: the timed frames come in rounds, every backend once per round, and IGT ratios are
+computed pair by pair within each round (the reported ratio: their median over the rounds). Writes ``bench.json`` (every figure with units and settings),
 ``bench.md`` (the paper's table first, then backends, roofline, sweeps, targets) and PNGs.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import queue
 import subprocess
 import sys
+import threading
 from pathlib import Path
+
+import numpy as np
 
 from sparseworld.bench.measure import stats
 from sparseworld.bench.worker import BACKENDS
+from sparseworld.runtime.errors import SparseWorldError
+
+WORKER_TIMEOUT_S = 3600
 
 DEFAULT_BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-no-arena",
                     "runtime-fp32-arena", "runtime-fast", "dense-runtime")
@@ -42,6 +50,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help=f"subset of {', '.join(BACKENDS)}")
     p.add_argument("--frames", type=int, default=20, help="timed frames per backend (default 20)")
     p.add_argument("--warmup", type=int, default=3, help="untimed frames first (default 3)")
+    p.add_argument("--rounds", type=int, default=4,
+                   help="the timed frames come in this many rounds, every backend taking its turn in each "
+                        "(the order rotating); IGT ratios are medians over the rounds' ratios (default 4)")
     p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     p.add_argument("--no-sweeps", action="store_true", help="skip the scaling sweeps")
     p.add_argument("--scene", type=Path, default=None, help="scene whose frames are used (default scene-0061)")
@@ -51,16 +62,72 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _worker(backend: str, artifacts: Path, scene: Path, args, out: Path) -> dict:
-    target = out / f"raw_{backend}.json"
-    cmd = [sys.executable, "-m", "sparseworld.bench.worker", "--backend", backend, "--artifacts", str(artifacts),
-           "--scene", str(scene), "--frames", str(args.frames), "--warmup", str(args.warmup),
-           "--threads", str(args.threads), "--out", str(target)]
-    print(f"[bench] {LABELS[backend]} ...", file=sys.stderr)
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
-    if done.returncode != 0:
-        return {"backend": backend, "error": done.stderr.strip().splitlines()[-1] if done.stderr else "failed"}
-    return json.loads(target.read_text())
+class _Worker:
+    """One backend's process (``bench/worker.py``), loaded and waiting for its turns."""
+
+    def __init__(self, backend: str, artifacts: Path, scene: Path, args, out: Path):
+        self.backend, self.target, self.log = backend, out / f"raw_{backend}.json", out / f"raw_{backend}.log"
+        cmd = [sys.executable, "-m", "sparseworld.bench.worker", "--backend", backend, "--artifacts", str(artifacts),
+               "--scene", str(scene), "--warmup", str(args.warmup), "--threads", str(args.threads),
+               "--out", str(self.target)]
+        print(f"[bench] loading {LABELS[backend]} ...", file=sys.stderr)
+        with open(self.log, "w") as log:
+            self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True)
+        self.replies: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+        self.error = self._await("ready")
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.replies.put(line.strip())
+        self.replies.put(None)  # the process ended
+
+    def _await(self, word: str) -> str | None:
+        """None once the worker replies ``word``; else why it did not."""
+        try:
+            while (line := self.replies.get(timeout=WORKER_TIMEOUT_S)) != word:
+                if line is None:
+                    return self._why()
+        except queue.Empty:
+            self.proc.kill()
+            return f"no reply in {WORKER_TIMEOUT_S} s"
+        return None
+
+    def _why(self) -> str:
+        """The ended worker's last line of stderr."""
+        self.proc.wait()
+        lines = self.log.read_text().strip().splitlines()
+        return lines[-1] if lines else f"exited with {self.proc.returncode}"
+
+    def turn(self, frames: int) -> None:
+        """Time ``frames`` frames now (nothing if the worker failed)."""
+        if self.error is None:
+            try:
+                self.proc.stdin.write(f"{frames}\n")
+                self.proc.stdin.flush()
+            except BrokenPipeError:
+                pass  # it ended; _await reads why
+            self.error = self._await("done")
+
+    def finish(self) -> dict:
+        """The worker's figures, or its error."""
+        if self.error is None:
+            self.proc.stdin.close()
+            if self.proc.wait(timeout=WORKER_TIMEOUT_S) != 0:
+                self.error = self._why()
+        if self.error is not None:
+            return {"backend": self.backend, "error": self.error}
+        self.log.unlink()
+        return json.loads(self.target.read_text())
+
+
+def measure_interleaved(workers: list[_Worker], frames: int, rounds: int) -> None:
+    """``frames`` timed frames per backend in ``rounds`` turns each; every round all backends in
+    turn, the order rotating from round to round."""
+    for r in range(rounds):
+        for w in workers[r % len(workers):] + workers[:r % len(workers)]:
+            w.turn(frames // rounds + (r < frames % rounds))
+        print(f"[bench] round {r + 1}/{rounds} done", file=sys.stderr)
 
 
 def summarise(raw: dict) -> dict:
@@ -76,21 +143,25 @@ def summarise(raw: dict) -> dict:
                     rollout_host=[x["rollout_host"] for x in t],
                     dreamer_call=[x["dreamer_step"] / raw["future_steps"] for x in t],
                     fmp_call=[x["future_planner"] / raw["future_steps"] for x in t])
+    igt_rounds = [float(np.median([x["rollout"] for x in t if x["round"] == r])) for r in range(raw["rounds"])]
     return {"backend": raw["backend"], "label": LABELS[raw["backend"]], "threads": raw["threads"],
-            "latency_ms": {k: stats(v) for k, v in part.items()},
+            "latency_ms": {k: stats(v) for k, v in part.items()}, "IGT_p50_per_round": igt_rounds,
             "memory_mb": {"peak_rss": raw["peak_rss_mb"], "after_load": raw["rss_loaded_mb"],
                           "at_start": raw["rss_start_mb"]},
             "first_frame_ms": raw.get("first_frame_ms"), "load_seconds": raw.get("load_seconds")}
 
 
 def ratios(results: dict) -> dict:
-    """IGT and IM ratios of every measured pair (row / column, medians), inside this run."""
+    """IGT and IM ratios of every measured pair (row / column) inside this run: IGT the median
+    over the rounds of the ratio of the two backends' medians in that round (``IGT_per_round``),
+    IM the ratio of peak memories."""
     ok = {k: v for k, v in results.items() if "error" not in v}
     out = {}
     for a, ra in ok.items():
         for b, rb in ok.items():
             if a != b:
-                out[f"{a} / {b}"] = {"IGT": ra["latency_ms"]["IGT"]["p50"] / rb["latency_ms"]["IGT"]["p50"],
+                per_round = [x / y for x, y in zip(ra["IGT_p50_per_round"], rb["IGT_p50_per_round"])]
+                out[f"{a} / {b}"] = {"IGT": float(np.median(per_round)), "IGT_per_round": per_round,
                                      "IM": ra["memory_mb"]["peak_rss"] / rb["memory_mb"]["peak_rss"]}
     return out
 
@@ -98,6 +169,8 @@ def ratios(results: dict) -> dict:
 def run(args: argparse.Namespace) -> int:
     from sparseworld.paths import shipped_scenes
 
+    if not 1 <= args.rounds <= args.frames:
+        raise SparseWorldError(f"--rounds must be between 1 and --frames ({args.frames}), got {args.rounds}")
     args.out.mkdir(parents=True, exist_ok=True)
     scene = args.scene or shipped_scenes() / "nuscenes-mini" / "sd_nuscenes_scene-0061.pkl"
     if args.soak is not None:
@@ -125,10 +198,10 @@ def run(args: argparse.Namespace) -> int:
         (args.out / "dense").mkdir(exist_ok=True)
         print("[bench] exporting the dense reference ...", file=sys.stderr)
         export_dense(cfg, args.out / "dense" / "dense.onnx")
-    results = {}
-    for backend in args.backends:
-        folder = args.out / "dense" if backend == "dense-runtime" else args.artifacts
-        results[backend] = summarise(_worker(backend, folder, scene, args, args.out))
+    workers = [_Worker(b, args.out / "dense" if b == "dense-runtime" else args.artifacts, scene, args, args.out)
+               for b in args.backends]
+    measure_interleaved(workers, args.frames, args.rounds)
+    results = {w.backend: summarise(w.finish()) for w in workers}
     # this machine's speed drifts: the peak is the best of a probe before and one after the backends
     print("[bench] matmul peaks again ...", file=sys.stderr)
     after = matmul_peaks(args.threads)
@@ -140,8 +213,8 @@ def run(args: argparse.Namespace) -> int:
     flops = stage_flops(cfg)
     report = {"machine": machine, "matmul_peak_gflops": peaks,
               "matmul_peak_probes_gflops": {"before": before, "after": after}, "config": cfg.to_dict(),
-              "settings": {"frames": args.frames, "warmup": args.warmup, "threads": args.threads,
-                           "scene": str(scene), "artifacts": str(args.artifacts),
+              "settings": {"frames": args.frames, "warmup": args.warmup, "rounds": args.rounds,
+                           "threads": args.threads, "scene": str(scene), "artifacts": str(args.artifacts),
                            "fast_path_topk": (manifest.data.get("fast_path") or {}).get("topk_agents")},
               "flops": flops, "results": results, "ratios": ratios(results), "sweeps": sweeps}
     if "dense-runtime" in results:

@@ -26,6 +26,7 @@ def write_report(report: dict, out: Path) -> Path:
              f"Machine: {m['cpu']}, {m['cores']} cores, flags {' '.join(m['flags'])}; Python {m['python']}; "
              + ", ".join(f"{k} {v}" for k, v in m["libraries"].items() if v) + ".",
              f"Settings: {report['settings']['frames']} timed frames after {report['settings']['warmup']} warm-up, "
+             f"in {report['settings']['rounds']} rounds (every backend in turn in each round), "
              f"{report['settings']['threads']} threads, config `{report['config']['name']}` "
              f"({report['config']['num_agents']} agent + {report['config']['num_map']} map slots, "
              f"{report['config']['future_steps']}-frame generation); each backend in its own process. "
@@ -49,9 +50,12 @@ def write_report(report: dict, out: Path) -> Path:
             rows.append([r["label"], part, _fmt(s["p50"]), _fmt(s["p90"]), _fmt(s["p99"]), _fmt(s["mean"]),
                          _fmt(s["std"]), s["n"]])
     lines += [_md_table(["backend", "part", "p50", "p90", "p99", "mean", "std", "n"], rows), ""]
-    lines += ["## Ratios inside this run (row / column, medians)", ""]
-    rows = [[k, _fmt(v["IGT"], 2), _fmt(v["IM"], 2)] for k, v in report["ratios"].items()]
-    lines += [_md_table(["pair", "IGT ratio", "IM ratio"], rows), ""]
+    lines += ["## Ratios inside this run (row / column)", "",
+              "IGT: the median over the rounds of the ratio of the two backends' median IGT in that round "
+              "(each round runs every backend in turn); IM: the ratio of peak memories.", ""]
+    rows = [[k, _fmt(v["IGT"], 2), ", ".join(_fmt(x, 2) for x in v["IGT_per_round"]), _fmt(v["IM"], 2)]
+            for k, v in report["ratios"].items()]
+    lines += [_md_table(["pair", "IGT ratio", "per round", "IM ratio"], rows), ""]
     peaks, probes = report["matmul_peak_gflops"], report["matmul_peak_probes_gflops"]
     lines += ["## Roofline", "", "Matrix-multiply peaks measured in this run (GFLOP/s, 1024^3, the better of a probe "
               "before and one after the backends): " + ", ".join(

@@ -13,16 +13,20 @@ Backends (all run the same frame loop and trajectory selection, ``runtime.runtim
   artifacts folder given), f steps per frame by onnxruntime.
 
 Frames: keyframes of one shipped nuScenes-mini scene at the model's capacities, looped
-(reset at the loop). Writes one JSON file: per-frame timings (ms) of every stage, IPT (the
-baseline head), IGT (the f-step rollout with cache updates), refiners, ATS, total, and
-memory (RSS after loading, peak RSS).
+(reset at the loop). ``sparseworld bench`` keeps every backend's process loaded and has them
+take turns through stdin (a line ``N``: time N frames; see ``serve``), so that the machine's
+drift during the run falls on all backends alike. Writes one JSON file: per-frame timings (ms)
+of every stage, each with its round, IPT (the baseline head), IGT (the f-step rollout with
+cache updates), refiners, ATS, total, and memory (RSS after loading, peak RSS).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
+from typing import Callable, TextIO
 
 from sparseworld.bench.measure import peak_rss_mb, rss_mb
 
@@ -95,45 +99,55 @@ def frames_for(cfg, scene_path: Path, count: int):
     return [build_frame(scene, int(s), fcfg, NoiseConfig.camera_like(0)) for s in steps]
 
 
-def measure_dense(folder: Path, frames: int, warmup: int, threads: int) -> dict:
+def load_dense(folder: Path, threads: int) -> tuple[dict, Callable[[], dict]]:
+    """The dense reference's rollout (torch-free); one call: one f-step rollout's timing."""
     from sparseworld.bench.dense_rollout import DenseRollout
     from sparseworld.runtime.config import get_config
 
-    start_rss = rss_mb()
     cfg = get_config("paper")
     rollout = DenseRollout(folder / "dense.onnx", cfg, threads)
-    loaded = rss_mb()
-    times = [rollout.step() for _ in range(warmup + frames)][warmup:]
-    return {"backend": "dense-runtime", "threads": threads, "frames": frames, "warmup": warmup,
-            "rss_start_mb": start_rss, "rss_loaded_mb": loaded, "peak_rss_mb": peak_rss_mb(),
-            "timings_ms": [{"rollout": t} for t in times], "future_steps": cfg.future_steps}
+    return {"future_steps": cfg.future_steps}, lambda: {"rollout": rollout.step()}
 
 
-def measure(backend: str, artifacts: Path, scene: Path, frames: int, warmup: int, threads: int) -> dict:
-    if backend == "dense-runtime":
-        return measure_dense(artifacts, frames, warmup, threads)
-    start_rss = rss_mb()
-    t0 = time.perf_counter()
+def load_runtime(backend: str, artifacts: Path, scene: Path, threads: int) -> tuple[dict, Callable[[], dict]]:
+    """A backend's runtime over the scene's keyframes, looped (reset at the loop); one call: one
+    frame's timings."""
     runtime = make_runtime(backend, artifacts, threads)
     sequence = frames_for(runtime.cfg, scene, 16)
     runtime.reset()
-    loaded = {"rss_mb": rss_mb(), "seconds": time.perf_counter() - t0}
-    timings, i, first_call = [], 0, None
-    for n in range(warmup + frames):
-        if i == len(sequence):
+
+    def frames():
+        while True:
+            yield from (runtime.step(f).timings_ms for f in sequence)
             runtime.reset()
-            i = 0
+
+    return {"future_steps": runtime.cfg.future_steps}, frames().__next__
+
+
+def serve(backend: str, artifacts: Path, scene: Path, warmup: int, threads: int, commands: TextIO,
+          replies: TextIO) -> dict:
+    """Load the backend, run ``warmup`` frames, reply ``ready``; then for each line ``N`` of
+    ``commands`` time N frames as the next round and reply ``done``; at the end of ``commands``
+    return every figure (timings tagged with their round, memory)."""
+    start_rss = rss_mb()
+    t0 = time.perf_counter()
+    info, frame = load_dense(artifacts, threads) if backend == "dense-runtime" else \
+        load_runtime(backend, artifacts, scene, threads)
+    loaded = {"rss_mb": rss_mb(), "seconds": time.perf_counter() - t0}
+    first_call = None
+    for _ in range(warmup):
         t = time.perf_counter()
-        result = runtime.step(sequence[i])
-        if first_call is None:
-            first_call = (time.perf_counter() - t) * 1e3  # includes compilation for compiled backends
-        i += 1
-        if n >= warmup:
-            timings.append(result.timings_ms)
-    return {"backend": backend, "threads": threads, "frames": frames, "warmup": warmup,
+        frame()
+        first_call = first_call or (time.perf_counter() - t) * 1e3  # includes compilation for compiled backends
+    print("ready", file=replies, flush=True)
+    timings, rounds = [], 0
+    for line in commands:
+        timings += [{**frame(), "round": rounds} for _ in range(int(line))]
+        rounds += 1
+        print("done", file=replies, flush=True)
+    return {"backend": backend, "threads": threads, "warmup": warmup, "frames": len(timings), "rounds": rounds,
             "rss_start_mb": start_rss, "rss_loaded_mb": loaded["rss_mb"], "load_seconds": loaded["seconds"],
-            "first_frame_ms": first_call, "peak_rss_mb": peak_rss_mb(), "timings_ms": timings,
-            "future_steps": runtime.cfg.future_steps}
+            "first_frame_ms": first_call, "peak_rss_mb": peak_rss_mb(), "timings_ms": timings, **info}
 
 
 def main() -> None:
@@ -141,12 +155,12 @@ def main() -> None:
     p.add_argument("--backend", choices=BACKENDS, required=True)
     p.add_argument("--artifacts", type=Path, required=True)
     p.add_argument("--scene", type=Path, required=True)
-    p.add_argument("--frames", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
-    a.out.write_text(json.dumps(measure(a.backend, a.artifacts, a.scene, a.frames, a.warmup, a.threads)))
+    replies, sys.stdout = sys.stdout, sys.stderr  # the replies' channel carries nothing else
+    a.out.write_text(json.dumps(serve(a.backend, a.artifacts, a.scene, a.warmup, a.threads, sys.stdin, replies)))
 
 
 if __name__ == "__main__":

@@ -54,15 +54,22 @@ def test_memory_probe_reports_every_phase(tiny_artifacts):
 def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     folder = tiny_artifacts[0]
     out = tmp_path / "bench"
-    assert main(["bench", "--artifacts", str(folder), "--out", str(out), "--frames", "2", "--warmup", "1",
-                 "--no-sweeps", "--backends", "pytorch-eager", "runtime-fp32", "runtime-fp32-no-arena",
-                 "runtime-fp32-arena"]) == 0
+    assert main(["bench", "--artifacts", str(folder), "--out", str(out), "--frames", "3", "--rounds", "2",
+                 "--warmup", "1", "--no-sweeps", "--backends", "pytorch-eager", "runtime-fp32",
+                 "runtime-fp32-no-arena", "runtime-fp32-arena"]) == 0
     report = json.loads((out / "bench.json").read_text())
     for backend in ("pytorch-eager", "runtime-fp32", "runtime-fp32-no-arena", "runtime-fp32-arena"):
         r = report["results"][backend]
         assert "error" not in r, r
-        assert r["latency_ms"]["IGT"]["n"] == 2 and r["latency_ms"]["IGT"]["p50"] > 0
+        assert r["latency_ms"]["IGT"]["n"] == 3 and r["latency_ms"]["IGT"]["p50"] > 0
         assert r["memory_mb"]["peak_rss"] >= r["memory_mb"]["after_load"] > 0
+        raw = json.loads((out / f"raw_{backend}.json").read_text())  # 3 frames in 2 rounds: 2 + 1
+        assert [t["round"] for t in raw["timings_ms"]] == [0, 0, 1]
+        assert r["IGT_p50_per_round"][1] == raw["timings_ms"][2]["rollout"]
+    pair = report["ratios"]["runtime-fp32 / pytorch-eager"]
+    fp32, eager = (report["results"][b]["IGT_p50_per_round"] for b in ("runtime-fp32", "pytorch-eager"))
+    assert pair["IGT_per_round"] == pytest.approx([f / e for f, e in zip(fp32, eager)])
+    assert pair["IGT"] == pytest.approx(sum(pair["IGT_per_round"]) / 2)  # the median of two
     # torch is not loaded by the runtime's process: its memory is well below PyTorch's
     assert report["results"]["runtime-fp32"]["memory_mb"]["after_load"] < \
         report["results"]["pytorch-eager"]["memory_mb"]["after_load"]
@@ -116,3 +123,18 @@ def test_the_iobinding_probe_times_every_graph_with_the_same_outputs(tiny_artifa
     assert {f.name for f in files} >= {"dreamer_step.onnx", "future_planner.onnx", "baseline_head.onnx"}
     r = compare(files[0], threads=1, rounds=1, calls=1)  # raises if IO binding changed an output
     assert r["run_ms"] > 0 and r["iobinding_ms"] > 0 and r["ratio"] == pytest.approx(r["iobinding_ms"] / r["run_ms"])
+
+
+def test_bench_reports_a_failing_backend_and_refuses_bad_rounds(tiny_artifacts, tmp_path, capsys):
+    """A backend whose process fails is reported with its error and the others still run;
+    more rounds than frames is refused before anything is measured."""
+    out = tmp_path / "bench"
+    assert main(["bench", "--artifacts", str(tiny_artifacts[0]), "--out", str(out), "--frames", "2", "--rounds", "3",
+                 "--no-sweeps"]) == 1
+    assert "--rounds must be between 1 and --frames (2), got 3" in capsys.readouterr().err and not out.exists()
+    # no int8 graphs in the tiny export: the fast path's process fails at load
+    assert main(["bench", "--artifacts", str(tiny_artifacts[0]), "--out", str(out), "--frames", "2", "--rounds", "2",
+                 "--warmup", "0", "--no-sweeps", "--backends", "runtime-fast", "runtime-fp32"]) == 0
+    report = json.loads((out / "bench.json").read_text())
+    assert "no int8 graphs" in report["results"]["runtime-fast"]["error"]
+    assert report["results"]["runtime-fp32"]["latency_ms"]["IGT"]["n"] == 2 and report["ratios"] == {}

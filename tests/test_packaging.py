@@ -41,7 +41,7 @@ def test_the_benchmark_worker_of_the_dense_reference_runs_without_torch():
 from pathlib import Path
 from sparseworld.bench import worker
 try:  # everything up to loading the graph (a torch import would raise ImportError here)
-    worker.measure_dense(Path("/nonexistent"), 1, 0, 1)
+    worker.load_dense(Path("/nonexistent"), 1)
 except ImportError:
     raise
 except Exception as exc:
