@@ -3,8 +3,9 @@
 Every backend runs in its own process (``bench/worker.py``) so that one backend's memory
 does not colour another's. This machine's speed drifts, so the processes stay loaded and take
 turns: the timed frames come in rounds, every backend once per round, and IGT ratios are
-computed pair by pair within each round (the reported ratio: their median over the rounds). Writes ``bench.json`` (every figure with units and settings),
-``bench.md`` (the paper's table first, then backends, roofline, sweeps, targets) and PNGs.
+computed pair by pair within each round (the reported ratio: their median over the rounds).
+Writes ``bench.json`` (every figure with units and settings), ``bench.md`` (the paper's table
+first, then backends, roofline, sweeps, targets) and PNGs.
 """
 from __future__ import annotations
 

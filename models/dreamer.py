@@ -18,9 +18,10 @@ import torch
 from torch import nn
 
 from sparseworld.runtime.config import ModelConfig
+from sparseworld.runtime.spec import ANCHOR_SIN_COS
 
 from .encoders import AgentAnchorEncoder, MapAnchorEncoder, ego_anchor
-from .gia import align_agents, align_map, continue_map
+from .gia import align_agents, align_map, continue_map, with_fields
 from .layers import FFN, AttentionBlock, FourierEmbed, mlp, slot_attention, slot_context, zero_last
 
 
@@ -101,8 +102,8 @@ class SparseDreamer(nn.Module):
             x = layer.ffn(x)
         x_agent, x_map, x_ego = x[:, :a], x[:, a:a + m], x[:, a + m]
         anchor = agents_gia + self.agent_reg(x_agent)
-        yaw = anchor[..., 6:8] / anchor[..., 6:8].norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        anchor = torch.cat([anchor[..., :6], yaw, anchor[..., 8:]], -1)
+        yaw = anchor[..., ANCHOR_SIN_COS]
+        anchor = with_fields(anchor, (ANCHOR_SIN_COS, yaw / yaw.norm(dim=-1, keepdim=True).clamp_min(1e-6)))
         agent_score_next = torch.sigmoid(self.agent_cls(x_agent)[..., 0] + _logit(agent_score))
         map_next = map_gia + self.map_reg(x_map)
         map_score_next = torch.sigmoid(self.map_cls(x_map)[..., 0] + _logit(map_score))

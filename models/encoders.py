@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from sparseworld.runtime.config import ModelConfig
+from sparseworld.runtime.spec import ANCHOR_LOG_SIZE, ANCHOR_SIN_COS, ANCHOR_VEL, ANCHOR_XYZ
 
 from .layers import mlp
 
@@ -24,8 +25,8 @@ class AgentAnchorEncoder(nn.Module):
         self.vel = mlp(3, dims - p - s - y)
 
     def forward(self, anchor: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.pos(anchor[..., 0:3] / 10.0), self.size(anchor[..., 3:6]),
-                          self.yaw(anchor[..., 6:8]), self.vel(anchor[..., 8:11] / 5.0)], dim=-1)
+        return torch.cat([self.pos(anchor[..., ANCHOR_XYZ] / 10.0), self.size(anchor[..., ANCHOR_LOG_SIZE]),
+                          self.yaw(anchor[..., ANCHOR_SIN_COS]), self.vel(anchor[..., ANCHOR_VEL] / 5.0)], dim=-1)
 
 
 class MapAnchorEncoder(nn.Module):

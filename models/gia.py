@@ -15,6 +15,20 @@ from __future__ import annotations
 
 import torch
 
+from sparseworld.runtime.spec import ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XY
+
+
+def with_fields(anchor: torch.Tensor, *fields: tuple[slice, torch.Tensor]) -> torch.Tensor:
+    """``anchor [..., 11]`` with the fields at each ``(slice, value)`` replaced (slices of
+    ``runtime.spec``, in layout order); one concatenation, so it exports as Slice + Concat."""
+    pieces, at = [], 0
+    for where, value in fields:
+        pieces += [anchor[..., at:where.start], value] if where.start > at else [value]
+        at = where.stop
+    if at < anchor.shape[-1]:
+        pieces.append(anchor[..., at:])
+    return torch.cat(pieces, -1)
+
 
 def _rotate_back(v: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """``R(-dyaw) v`` for vectors ``v [..., 2]`` (cos, sin broadcast as ``[..., 1]``)."""
@@ -26,12 +40,11 @@ def align_agents(anchor: torch.Tensor, ego_motion: torch.Tensor, dt: float) -> t
     """Agent anchors ``[B, A, 11]`` of the current frame -> pre-projected anchors in the next frame."""
     d = ego_motion[:, None, 0:2]  # [B, 1, 2]
     cos, sin = torch.cos(ego_motion[:, None, 2:3]), torch.sin(ego_motion[:, None, 2:3])  # [B, 1, 1]
-    vel = anchor[..., 8:10]
-    centre = _rotate_back(anchor[..., 0:2] + vel * dt - d, cos, sin)
-    s, c = anchor[..., 6:7], anchor[..., 7:8]
+    vel = anchor[..., ANCHOR_VXY]
+    centre = _rotate_back(anchor[..., ANCHOR_XY] + vel * dt - d, cos, sin)
+    s, c = anchor[..., ANCHOR_SIN_COS].split(1, dim=-1)  # [..., 1] each
     yaw = torch.cat([s * cos - c * sin, c * cos + s * sin], dim=-1)  # sin, cos of (yaw - dyaw)
-    vel_next = _rotate_back(vel, cos, sin)
-    return torch.cat([centre, anchor[..., 2:6], yaw, vel_next, anchor[..., 10:11]], dim=-1)
+    return with_fields(anchor, (ANCHOR_XY, centre), (ANCHOR_SIN_COS, yaw), (ANCHOR_VXY, _rotate_back(vel, cos, sin)))
 
 
 def align_map(anchor: torch.Tensor, ego_motion: torch.Tensor) -> torch.Tensor:

@@ -5,6 +5,7 @@ import torch
 
 from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.contracts import CONTRACTS, dims
+from sparseworld.runtime.spec import ANCHOR_SIN_COS
 
 _TORCH_DTYPES = {"float32": torch.float32, "int64": torch.int64, "bool": torch.bool}
 
@@ -34,6 +35,7 @@ def example_inputs(stage: str, cfg: ModelConfig, batch: int = 1, seed: int = 0, 
         else:
             t = torch.randn(shape, generator=g)
             if spec.name.endswith("agent_anchor"):  # unit (sin, cos) of the yaw
-                t[..., 6:8] = t[..., 6:8] / t[..., 6:8].norm(dim=-1, keepdim=True)
+                yaw = t[..., ANCHOR_SIN_COS]
+                t[..., ANCHOR_SIN_COS] = yaw / yaw.norm(dim=-1, keepdim=True)
         out[spec.name] = t
     return out

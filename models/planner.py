@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from sparseworld.runtime.config import ModelConfig
+from sparseworld.runtime.spec import ANCHOR_COS, ANCHOR_SIN, ANCHOR_XY
 
 from .encoders import AgentAnchorEncoder, MapAnchorEncoder, ego_anchor
 from .layers import FFN, AttentionBlock, gather_tokens, mlp, slot_attention, slot_context, zero_last
@@ -125,9 +126,9 @@ class MotionHead(nn.Module):
         k, t = self.shape
         q = feature[:, :, None] + self.mode_embed(self.anchors.reshape(k, 2 * t))  # [B, A, K, D]
         local = self.anchors + self.reg(q).reshape(*q.shape[:3], t, 2)  # [B, A, K, T, 2]
-        s, c = anchor[..., 6, None, None], anchor[..., 7, None, None]  # [B, A, 1, 1]
+        s, c = anchor[..., ANCHOR_SIN, None, None], anchor[..., ANCHOR_COS, None, None]  # [B, A, 1, 1]
         x, y = local[..., 0], local[..., 1]
-        motion = torch.stack([c * x - s * y, s * x + c * y], -1) + anchor[..., None, None, 0:2]
+        motion = torch.stack([c * x - s * y, s * x + c * y], -1) + anchor[..., None, None, ANCHOR_XY]
         return motion, torch.softmax(self.cls(q)[..., 0], dim=-1)
 
 

@@ -28,9 +28,12 @@ def _fields(*names: str) -> slice:
 
 
 ANCHOR_XY = _fields("x", "y")
+ANCHOR_XYZ = _fields("x", "y", "z")
 ANCHOR_LOG_SIZE = _fields("log_l", "log_w", "log_h")
 ANCHOR_SIN_COS = _fields("sin_yaw", "cos_yaw")
+ANCHOR_SIN, ANCHOR_COS = AGENT_ANCHOR_FIELDS.index("sin_yaw"), AGENT_ANCHOR_FIELDS.index("cos_yaw")
 ANCHOR_VXY = _fields("vx", "vy")
+ANCHOR_VEL = _fields("vx", "vy", "vz")
 
 # Agent classes (ScenarioNet track types, in this order).
 AGENT_CLASSES = ("VEHICLE", "PEDESTRIAN", "CYCLIST", "TRAFFIC_CONE", "TRAFFIC_BARRIER", "OTHER")

@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 
 from conftest import NUSCENES_0061  # noqa: E402
 from sparseworld.models.cost import stage_flops, stage_parameters  # noqa: E402
-from sparseworld.models.gia import align_agents, align_map, continue_map  # noqa: E402
+from sparseworld.models.gia import align_agents, align_map, continue_map, with_fields  # noqa: E402
 from sparseworld.models.inputs import example_inputs, torch_dtype  # noqa: E402
 from sparseworld.models.stages import STAGE_CLASSES, build_stages  # noqa: E402
 from sparseworld.runtime import load_scene  # noqa: E402
@@ -54,6 +54,20 @@ def test_gia_against_the_closed_form():
     advanced[:, 0:2] += advanced[:, 8:10] * dt
     host = transform_anchors(advanced, invert_pose(np.array([dx, dy, dyaw])))
     np.testing.assert_allclose(out.numpy(), host[0], atol=1e-5)
+
+
+def test_with_fields_replaces_only_the_named_fields():
+    from sparseworld.runtime.spec import AGENT_ANCHOR_DIM, ANCHOR_SIN_COS, ANCHOR_VEL, ANCHOR_XY
+
+    anchor = torch.arange(2 * AGENT_ANCHOR_DIM, dtype=torch.float32).reshape(2, AGENT_ANCHOR_DIM)
+    xy, yaw, vel = torch.full((2, 2), -1.0), torch.full((2, 2), -2.0), torch.full((2, 3), -3.0)
+    expected = anchor.clone()
+    expected[:, ANCHOR_XY], expected[:, ANCHOR_SIN_COS], expected[:, ANCHOR_VEL] = xy, yaw, vel
+    torch.testing.assert_close(with_fields(anchor, (ANCHOR_XY, xy), (ANCHOR_SIN_COS, yaw), (ANCHOR_VEL, vel)),
+                               expected, rtol=0, atol=0)  # first and last fields included
+    expected = anchor.clone()
+    expected[:, ANCHOR_SIN_COS] = yaw
+    torch.testing.assert_close(with_fields(anchor, (ANCHOR_SIN_COS, yaw)), expected, rtol=0, atol=0)
 
 
 PATCH = (-30.0, 30.0, -15.0, 15.0)

@@ -24,6 +24,9 @@ from dataclasses import dataclass
 import torch
 
 from sparseworld.evaluation.detection import DIST_THRESHOLDS
+from sparseworld.runtime.spec import ANCHOR_COS, ANCHOR_SIN, ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XY
+
+from ..gia import with_fields
 
 _P_EPS = 1e-6
 
@@ -121,7 +124,7 @@ def agent_forecast_loss(anchor, score, target, found, valid):
     w = anchor.new_tensor(ANCHOR_WEIGHTS)
     pos = found & valid
     reg = _mean(((anchor - target).abs() * w).sum(-1)[pos].sum(), pos.sum())
-    cls = focal_loss(score, forecast_quality(anchor[..., 0:2], target[..., 0:2], pos), valid)
+    cls = focal_loss(score, forecast_quality(anchor[..., ANCHOR_XY], target[..., ANCHOR_XY], pos), valid)
     return reg, cls
 
 
@@ -167,11 +170,10 @@ def _rot(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
 def carry_anchors(anchor: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     """Anchors ``[B, A, 11]`` of the frame of ``pose [B, 3]`` expressed in its parent frame."""
     c, s = torch.cos(pose[:, None, 2]), torch.sin(pose[:, None, 2])  # [B, 1]
-    xy = _rot(anchor[..., 0:2], c, s) + pose[:, None, 0:2]
-    sin = s * anchor[..., 7] + c * anchor[..., 6]
-    cos = c * anchor[..., 7] - s * anchor[..., 6]
-    vel = _rot(anchor[..., 8:10], c, s)
-    return torch.cat([xy, anchor[..., 2:6], sin[..., None], cos[..., None], vel, anchor[..., 10:11]], -1)
+    a_sin, a_cos = anchor[..., ANCHOR_SIN], anchor[..., ANCHOR_COS]
+    yaw = torch.stack([s * a_cos + c * a_sin, c * a_cos - s * a_sin], -1)  # sin, cos of (yaw + pose yaw)
+    return with_fields(anchor, (ANCHOR_XY, _rot(anchor[..., ANCHOR_XY], c, s) + pose[:, None, 0:2]),
+                       (ANCHOR_SIN_COS, yaw), (ANCHOR_VXY, _rot(anchor[..., ANCHOR_VXY], c, s)))
 
 
 def carry_points(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:

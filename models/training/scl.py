@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 
 from sparseworld.runtime.safety import MIN_HEADING_STEP  # the twins share the heading rule
+from sparseworld.runtime.spec import ANCHOR_COS, ANCHOR_LOG_SIZE, ANCHOR_SIN, ANCHOR_VXY, ANCHOR_XY
 from sparseworld.runtime.safety import THETA as DEFAULT_THETA  # m: the safety margin
 
 _EPS = 1e-12
@@ -145,12 +146,12 @@ def forecast_boxes(current_anchor: torch.Tensor, forecast_anchor: torch.Tensor, 
     by its own velocity. ``current_anchor [B, A, 11]`` gives the box sizes (the current frame's).
     """
     f = forecast_anchor.shape[1]
-    size = torch.exp(current_anchor[..., 3:5])  # [B, A, 2]
+    size = torch.exp(current_anchor[..., ANCHOR_LOG_SIZE][..., :2])  # [B, A, 2] length, width
     steps = []
     for t in range(1, plan_steps + 1):
         a = forecast_anchor[:, min(t, f) - 1]  # [B, A, 11]
-        xy = a[..., 0:2] + a[..., 8:10] * (max(t - f, 0) * dt)
-        yaw = torch.atan2(a[..., 6], a[..., 7])
+        xy = a[..., ANCHOR_XY] + a[..., ANCHOR_VXY] * (max(t - f, 0) * dt)
+        yaw = torch.atan2(a[..., ANCHOR_SIN], a[..., ANCHOR_COS])
         steps.append(torch.cat([xy, yaw[..., None], size], -1))
     return torch.stack(steps, 1)
 
@@ -161,6 +162,7 @@ def motion_boxes(motion: torch.Tensor, motion_score: torch.Tensor, anchor: torch
     best = motion_score.argmax(-1)  # [B, A]
     pick = best[..., None, None, None].expand(*best.shape, 1, *motion.shape[-2:])
     path = torch.gather(motion, 2, pick)[:, :, 0, :plan_steps]  # [B, A, P, 2]
-    yaw = trajectory_headings(path, anchor[..., 0:2], torch.atan2(anchor[..., 6], anchor[..., 7]))  # [B, A, P]
-    size = torch.exp(anchor[..., None, 3:5]).expand(*path.shape[:-1], 2)
+    heading = torch.atan2(anchor[..., ANCHOR_SIN], anchor[..., ANCHOR_COS])
+    yaw = trajectory_headings(path, anchor[..., ANCHOR_XY], heading)  # [B, A, P]
+    size = torch.exp(anchor[..., None, ANCHOR_LOG_SIZE][..., :2]).expand(*path.shape[:-1], 2)  # [B, A, P, 2]
     return torch.cat([path, yaw[..., None], size], -1).transpose(1, 2)
