@@ -25,13 +25,6 @@ from sparseworld.runtime.errors import SparseWorldError
 
 WORKER_TIMEOUT_S = 3600
 
-DEFAULT_BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-no-arena",
-                    "runtime-fp32-arena", "runtime-fast", "dense-runtime")
-LABELS = {"pytorch-eager": "PyTorch eager fp32", "pytorch-compile-bf16": "PyTorch torch.compile + bf16 autocast",
-          "runtime-fp32": "runtime fp32 (onnxruntime, one shared arena)",
-          "runtime-fp32-no-arena": "runtime fp32, arena off",
-          "runtime-fp32-arena": "runtime fp32, an arena per stage + memory patterns",
-          "runtime-fast": "runtime fast path (int8 + top-K)", "dense-runtime": "dense occupancy reference (runtime)"}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -47,7 +40,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "--soak N and --fuzz N run the long-run and bad-input benchmarks instead.")
     p.add_argument("--artifacts", type=Path, required=True, help="artifact folder (paper config for the table)")
     p.add_argument("--out", type=Path, required=True, help="report folder (created)")
-    p.add_argument("--backends", nargs="+", choices=BACKENDS, default=list(DEFAULT_BACKENDS), metavar="NAME",
+    p.add_argument("--backends", nargs="+", choices=list(BACKENDS), default=list(BACKENDS), metavar="NAME",
                    help=f"subset of {', '.join(BACKENDS)}")
     p.add_argument("--frames", type=int, default=20, help="timed frames per backend (default 20)")
     p.add_argument("--warmup", type=int, default=3, help="untimed frames first (default 3)")
@@ -71,7 +64,7 @@ class _Worker:
         cmd = [sys.executable, "-m", "sparseworld.bench.worker", "--backend", backend, "--artifacts", str(artifacts),
                "--scene", str(scene), "--warmup", str(args.warmup), "--threads", str(args.threads),
                "--out", str(self.target)]
-        print(f"[bench] loading {LABELS[backend]} ...", file=sys.stderr)
+        print(f"[bench] loading {BACKENDS[backend].label} ...", file=sys.stderr)
         with open(self.log, "w") as log:
             self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True)
         self.replies: queue.Queue = queue.Queue()
@@ -145,7 +138,7 @@ def summarise(raw: dict) -> dict:
                     dreamer_call=[x["dreamer_step"] / raw["future_steps"] for x in t],
                     fmp_call=[x["future_planner"] / raw["future_steps"] for x in t])
     igt_rounds = [float(np.median([x["rollout"] for x in t if x["round"] == r])) for r in range(raw["rounds"])]
-    return {"backend": raw["backend"], "label": LABELS[raw["backend"]], "threads": raw["threads"],
+    return {"backend": raw["backend"], "label": BACKENDS[raw["backend"]].label, "threads": raw["threads"],
             "latency_ms": {k: stats(v) for k, v in part.items()}, "IGT_p50_per_round": igt_rounds,
             "memory_mb": {"peak_rss": raw["peak_rss_mb"], "after_load": raw["rss_loaded_mb"],
                           "at_start": raw["rss_start_mb"]},
@@ -237,14 +230,12 @@ def roofline(results: dict, flops: dict, fast_flops: dict | None, peaks: dict, b
     has bf16 matrix hardware; without it the bf16 probe measures an emulation, no peak, and
     the bf16 path gets no percentage."""
     out = {}
-    peak_of = {"pytorch-eager": "torch_fp32", "pytorch-compile-bf16": "torch_bf16", "runtime-fp32": "ort_fp32",
-               "runtime-fp32-no-arena": "ort_fp32", "runtime-fp32-arena": "ort_fp32", "runtime-fast": "ort_int8"}
     for backend, r in results.items():
-        if "error" in r or "dreamer_call" not in r["latency_ms"]:
+        peak = BACKENDS[backend].peak
+        if "error" in r or peak is None:
             continue
         row = {}
         table = fast_flops if backend == "runtime-fast" and fast_flops else flops
-        peak = peak_of[backend]
         has_peak = bf16 or peak != "torch_bf16"
         for stage, key in (("dreamer_step", "dreamer_call"), ("future_planner", "fmp_call")):
             gflops = table[stage] / (r["latency_ms"][key]["p50"] / 1e3) / 1e9

@@ -4,9 +4,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from sparseworld.bench.machine import bf16_hardware
+from sparseworld.bench.worker import BACKENDS
 from sparseworld.tables import format_table
 
-_REPRESENTATION = {"dense-runtime": "dense occupancy 200x200x16"}
 
 
 def _fmt(x, digits=1):
@@ -35,10 +35,10 @@ def write_report(report: dict, out: Path) -> Path:
     rows = []
     for b, r in res.items():
         if "error" in r:
-            rows.append([b, _REPRESENTATION.get(b, "sparse instances"), "failed", "", r["error"][:80]])
+            rows.append([b, BACKENDS[b].representation, "failed", "", r["error"][:80]])
             continue
         lat = r["latency_ms"]
-        rows.append([r["label"], _REPRESENTATION.get(b, "sparse instances"), _fmt(r["memory_mb"]["peak_rss"], 0),
+        rows.append([r["label"], BACKENDS[b].representation, _fmt(r["memory_mb"]["peak_rss"], 0),
                      _fmt(lat["IPT"]["p50"]) if "IPT" in lat else "-", _fmt(lat["IGT"]["p50"])])
     lines += [_md_table(["method", "representation", "IM (MB)", "IPT (ms)", "IGT (ms)"], rows), ""]
     lines += ["## Every part, every backend", ""]

@@ -25,14 +25,31 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TextIO
 
 from sparseworld.bench.measure import peak_rss_mb, rss_mb
 
-BACKENDS = ("pytorch-eager", "pytorch-compile-bf16", "runtime-fp32", "runtime-fp32-no-arena", "runtime-fp32-arena",
-            "runtime-fast", "dense-runtime")
-ARENA_OF = {"runtime-fp32-no-arena": "off", "runtime-fp32-arena": "session"}  # the others: the default, "shared"
+
+
+@dataclass(frozen=True)
+class Backend:
+    label: str  # as the report names it
+    peak: str | None  # the matmul peak (bench/machine.py) its GFLOP/s are compared with; None: no roofline
+    arena: str = "shared"  # the runtime's onnxruntime memory (runtime.sessions.ARENA_MODES)
+    representation: str = "sparse instances"
+
+
+BACKENDS = {
+    "pytorch-eager": Backend("PyTorch eager fp32", "torch_fp32"),
+    "pytorch-compile-bf16": Backend("PyTorch torch.compile + bf16 autocast", "torch_bf16"),
+    "runtime-fp32": Backend("runtime fp32 (onnxruntime, one shared arena)", "ort_fp32"),
+    "runtime-fp32-no-arena": Backend("runtime fp32, arena off", "ort_fp32", arena="off"),
+    "runtime-fp32-arena": Backend("runtime fp32, an arena per stage + memory patterns", "ort_fp32", arena="session"),
+    "runtime-fast": Backend("runtime fast path (int8 + top-K)", "ort_int8"),
+    "dense-runtime": Backend("dense occupancy reference (runtime)", None, representation="dense occupancy 200x200x16"),
+}
 
 
 class CompiledRunner:
@@ -76,7 +93,7 @@ def make_runtime(backend: str, artifacts: Path, threads: int):
     if backend.startswith("runtime"):
         fast = backend == "runtime-fast"
         return Runtime.from_artifacts(artifacts, threads=threads, precision="int8" if fast else "fp32",
-                                      arena=ARENA_OF.get(backend, "shared"), fast_path=fast)
+                                      arena=BACKENDS[backend].arena, fast_path=fast)
     import torch
 
     torch.set_num_threads(threads)
@@ -152,7 +169,7 @@ def serve(backend: str, artifacts: Path, scene: Path, warmup: int, threads: int,
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backend", choices=BACKENDS, required=True)
+    p.add_argument("--backend", choices=list(BACKENDS), required=True)
     p.add_argument("--artifacts", type=Path, required=True)
     p.add_argument("--scene", type=Path, required=True)
     p.add_argument("--warmup", type=int, default=3)
