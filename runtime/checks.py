@@ -62,7 +62,7 @@ from .config import ModelConfig
 from .contracts import CONTRACTS
 from .errors import FrameError, RuntimeFault
 from .frames import AgentSet, EgoState, Frame, MapSet, resize_frame
-from .spec import AGENT_ANCHOR_FIELDS, COMMANDS
+from .spec import AGENT_ANCHOR_FIELDS, ANCHOR_LOG_SIZE, ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XYZ, COMMANDS
 
 MAX_POSITION = 1000.0  # m: agent centres (x, y, z) and map points, ego frame
 MAX_POSE_XY = 1.0e7  # m: the ego pose in the map frame (UTM-sized coordinates fit)
@@ -75,9 +75,8 @@ MAX_CENTER_OFFSET = 10.0  # m: ego reference point to box centre
 SINCOS_TOLERANCE = 0.01  # | ||(sin, cos)|| - 1 | of an agent's yaw
 
 _LOG_MIN, _LOG_MAX = float(np.log(MIN_SIZE)), float(np.log(MAX_SIZE))
-_F = {name: i for i, name in enumerate(AGENT_ANCHOR_FIELDS)}
-_XYZ = [_F["x"], _F["y"], _F["z"]]
-_LOG_SIZE = [_F["log_l"], _F["log_w"], _F["log_h"]]
+_FIELD = range(len(AGENT_ANCHOR_FIELDS))  # a field's column; a spec slice of it: the columns of a group
+_VZ = AGENT_ANCHOR_FIELDS.index("vz")
 _F32, _F64, _I64, _BOOL = np.dtype(np.float32), np.dtype(np.float64), np.dtype(np.int64), np.dtype(bool)
 
 
@@ -173,22 +172,21 @@ def _check_agents(a: AgentSet, cfg: ModelConfig) -> AgentSet:
     finite = np.isfinite(anchors)
     for j, name in enumerate(AGENT_ANCHOR_FIELDS):
         _first(occ & ~finite[:, j], f"agents.anchors.{name}", anchors[:, j], "non-finite value")
-    for j in _XYZ:
+    for j in _FIELD[ANCHOR_XYZ]:
         _first(occ & (np.abs(anchors[:, j]) > MAX_POSITION), f"agents.anchors.{AGENT_ANCHOR_FIELDS[j]}",
                anchors[:, j], f"outside [-{MAX_POSITION:g}, {MAX_POSITION:g}] m of the ego")
-    for j in _LOG_SIZE:
+    for j in _FIELD[ANCHOR_LOG_SIZE]:
         outside = (anchors[:, j] < _LOG_MIN) | (anchors[:, j] > _LOG_MAX)
         _first(occ & outside, f"agents.anchors.{AGENT_ANCHOR_FIELDS[j]}", anchors[:, j],
                f"log size outside [ln {MIN_SIZE:g}, ln {MAX_SIZE:g}] (box sides must lie in "
                f"[{MIN_SIZE:g}, {MAX_SIZE:g}] m; zero or negative sizes have no log)")
-    norm = np.hypot(anchors[:, _F["sin_yaw"]].astype(np.float64), anchors[:, _F["cos_yaw"]].astype(np.float64))
-    _first(occ & (np.abs(norm - 1.0) > SINCOS_TOLERANCE), "agents.anchors.sin_yaw,cos_yaw",
-           anchors[:, [_F["sin_yaw"], _F["cos_yaw"]]], f"(sin, cos) of the yaw has norm off 1 by more than "
-           f"{SINCOS_TOLERANCE:g}")
-    speed = np.hypot(anchors[:, _F["vx"]].astype(np.float64), anchors[:, _F["vy"]].astype(np.float64))
-    _first(occ & (speed > MAX_SPEED), "agents.anchors.vx,vy", anchors[:, [_F["vx"], _F["vy"]]],
-           f"speed above {MAX_SPEED:g} m/s")
-    _first(occ & (np.abs(anchors[:, _F["vz"]]) > MAX_SPEED), "agents.anchors.vz", anchors[:, _F["vz"]],
+    sin_cos, vxy = anchors[:, ANCHOR_SIN_COS], anchors[:, ANCHOR_VXY]
+    norm = np.hypot(*sin_cos.astype(np.float64).T)
+    _first(occ & (np.abs(norm - 1.0) > SINCOS_TOLERANCE), "agents.anchors.sin_yaw,cos_yaw", sin_cos,
+           f"(sin, cos) of the yaw has norm off 1 by more than {SINCOS_TOLERANCE:g}")
+    speed = np.hypot(*vxy.astype(np.float64).T)
+    _first(occ & (speed > MAX_SPEED), "agents.anchors.vx,vy", vxy, f"speed above {MAX_SPEED:g} m/s")
+    _first(occ & (np.abs(anchors[:, _VZ]) > MAX_SPEED), "agents.anchors.vz", anchors[:, _VZ],
            f"outside [-{MAX_SPEED:g}, {MAX_SPEED:g}] m/s")
     _first(occ & ~((score >= 0) & (score <= 1)), "agents.score", score, "must be a confidence in [0, 1]")
     n_cls = cfg.num_agent_classes
