@@ -34,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "(IGT: Sparse Dreamer + FMP per step, cache updates included), refiners, ATS and the whole "
                     "frame for PyTorch eager, torch.compile + bf16, the runtime (fp32 with one shared arena, the "
                     "arena off, an arena per stage; fast path) and a "
-                    "dense occupancy reference, each in its own process; the machine's matmul peaks and achieved "
+                    "dense occupancy reference, each in its own process (all loaded at once, so the machine needs "
+                    "the sum of their IM; they take turns in rounds); the machine's matmul peaks and achieved "
                     "GFLOP/s; sweeps over agent slots, horizon, cached frames and threads. Export the artifacts "
                     "first: sparseworld export --config paper --random-init --precision int8 --fast-topk 300 --out DIR. "
                     "--soak N and --fuzz N run the long-run and bad-input benchmarks instead.")
