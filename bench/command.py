@@ -23,8 +23,7 @@ from sparseworld.bench.measure import stats
 from sparseworld.bench.worker import BACKENDS
 from sparseworld.runtime.errors import SparseWorldError
 
-WORKER_TIMEOUT_S = 3600
-
+WORKER_TIMEOUT_S = 3600  # s: the longest a worker may take to load, warm up or time its frames
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
