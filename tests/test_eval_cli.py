@@ -85,3 +85,15 @@ def test_model_predictors_say_what_they_need(argv, code, needs, two_scenes, tmp_
 def test_eval_on_a_missing_folder_fails_cleanly(tmp_path, capsys):
     assert main(["eval", "--scenes", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_the_report_logs_colliding_plans_frame_by_frame():
+    from sparseworld.evaluation.report import _collision_log
+
+    hit = {"frame": "scene-1 at 2.0 s", "candidate": "base", "vad_s": [], "box_s": [2.5, 3.0]}
+    methods = {"eager": {"planning": {"base": {}, "selected": {}, "collisions": [
+                   hit, {**hit, "candidate": "selected", "vad_s": [3.0], "box_s": [3.0]}]}},
+               "copy-paste": {"planning": None}, "const-vel": {"planning": {"selected": {}, "collisions": []}}}
+    rows = [line for line in _collision_log(methods) if line.startswith("| eager")]
+    assert rows == ["| eager | scene-1 at 2.0 s | – / 2.5, 3 | n/a | n/a | 3 / 3 |"]
+    assert _collision_log({"const-vel": methods["const-vel"]}) == []  # no collisions: no section

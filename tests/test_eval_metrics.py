@@ -266,19 +266,22 @@ def test_collisions_count_only_where_the_true_trajectory_is_free():
     straight4 = np.stack([2.0 * np.arange(1, 7), np.zeros(6)], 1)  # 4 m/s: hits the car from step 3
     acc = PlanningAccumulator()
     f = planning_frame(ego_v=2.0)  # the true ego (2 m/s) itself reaches the car at steps 5 and 6
-    acc.add(plan_from(selected=straight4), f.gt, f.ego.center_offset)
+    acc.add(plan_from(selected=straight4), f.gt, f.ego.center_offset, "scene at 2.0 s")
     r = acc.result()
     assert r["ground_truth"]["collision_box"]["3s"] == pytest.approx(2 / 6)
     counted = {"1s": 0.0, "2s": 2 / 4, "3s": 2 / 6, "avg": (0.5 + 1 / 3) / 3}  # steps 3 and 4 of 6
     assert r["selected"]["collision_box"] == pytest.approx(counted)
     assert r["selected"]["collision_vad"] == r["selected"]["collision_box"]
+    # the log names the frame and the counted steps' times (1.5 and 2 s), not the true ego's (2.5, 3 s)
+    assert r["collisions"] == [{"frame": "scene at 2.0 s", "candidate": "selected", "vad_s": [1.5, 2.0],
+                                "box_s": [1.5, 2.0]}]
     # a plan that collides exactly where the true trajectory does: nothing is counted
     same = PlanningAccumulator()
     g = planning_frame(ego_v=4.0, car_x=5.0)  # the true ego drives through the car (steps 1 to 4)
     same.add(plan_from(selected=straight4), g.gt, g.ego.center_offset)
     assert same.result()["ground_truth"]["collision_box"]["3s"] == pytest.approx(4 / 6)
     assert same.result()["selected"]["collision_box"]["3s"] == 0.0
-    assert same.result()["selected"]["collision_vad"]["3s"] == 0.0
+    assert same.result()["selected"]["collision_vad"]["3s"] == 0.0 and same.result()["collisions"] == []
 
 
 def test_l2_at_k_seconds_is_the_mean_over_the_first_2k_steps_and_short_futures_are_skipped():

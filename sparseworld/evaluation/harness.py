@@ -113,7 +113,7 @@ class MethodMetrics:
             self.base_motion.add(pred.agents, pred.base_motion, gt.agents, gt.agent_future, gt.agent_future_mask)
         if pred.plan is not None:
             self.planning = self.planning or PlanningAccumulator()
-            self.planning.add(pred.plan, gt, truth.ego.center_offset)
+            self.planning.add(pred.plan, gt, truth.ego.center_offset, f"{truth.scene_id} at {truth.timestamp:.1f} s")
         self.seconds += seconds
         self.frames += 1
 

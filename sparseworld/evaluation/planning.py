@@ -135,14 +135,18 @@ def collide_boxes(trajs: np.ndarray, obs: Obstacles, offset: float) -> np.ndarra
 
 
 class PlanningAccumulator:
-    """Every plan candidate over many frames; ``result()`` per candidate."""
+    """Every plan candidate over many frames; ``result()`` per candidate, and every counted
+    collision by frame (``collisions``: frame, candidate, the seconds of its colliding steps
+    under each protocol)."""
 
     def __init__(self) -> None:
         self._rows: dict[str, list[np.ndarray]] = {c: [] for c in PLAN_CANDIDATES}  # [3, T]: L2, VAD, box
         self._gt: list[np.ndarray] = []  # [2, T]: the ground truth's own collisions
+        self.collisions: list[dict] = []
         self.skipped = 0  # frames without a complete ego future
 
-    def add(self, plan: EgoPlan, gt: GroundTruth, center_offset: float) -> None:
+    def add(self, plan: EgoPlan, gt: GroundTruth, center_offset: float, frame: str = "") -> None:
+        """One frame's plans (``frame``: how the collision log names it)."""
         if not gt.ego_future_mask.all():
             self.skipped += 1
             return
@@ -154,7 +158,11 @@ class PlanningAccumulator:
         self._gt.append(hits[0])
         for k, name in enumerate(names, start=1):
             l2 = np.linalg.norm(trajs[k] - truth, axis=-1)
-            self._rows[name].append(np.concatenate([l2[None], hits[k] & ~hits[0]]))
+            counted = hits[k] & ~hits[0]
+            self._rows[name].append(np.concatenate([l2[None], counted]))
+            if counted.any():
+                vad, box = ([KEYFRAME_DT * (i + 1) for i in np.flatnonzero(c)] for c in counted)
+                self.collisions.append({"frame": frame, "candidate": name, "vad_s": vad, "box_s": box})
 
     def result(self) -> dict:
         out: dict = {}
@@ -169,6 +177,7 @@ class PlanningAccumulator:
             out["ground_truth"] = {"collision_vad": _at_seconds(gt_steps[0]), "collision_box": _at_seconds(gt_steps[1]),
                                    "frames": len(self._gt)}
         out["skipped_frames"] = self.skipped
+        out["collisions"] = self.collisions
         return out
 
 

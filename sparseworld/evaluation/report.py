@@ -130,7 +130,27 @@ def _planning_section(methods: dict) -> list[str]:
             "the ground-truth trajectory is collision-free under the same test; it itself collides at "
             f"{100 * gt['collision_vad']['3s']:.2f}% (VAD) / {100 * gt['collision_box']['3s']:.2f}% (box) "
             f"of the steps up to 3 s, over {gt['frames']} frames.", "",
-            *table(["method", *(c[0] for c in cols)], rows, cols), ""]
+            *table(["method", *(c[0] for c in cols)], rows, cols), "", *_collision_log(methods)]
+
+
+def _collision_log(methods: dict) -> list[str]:
+    """Every frame where a plan candidate collided (where the ground truth did not), by method."""
+    lines = ["### Colliding plans, frame by frame", "",
+             "The steps (s) at which each candidate collides, VAD / box protocol; – : no counted collision; "
+             "n/a: the method has no such candidate.", "",
+             "| method | frame | " + " | ".join(PLAN_CANDIDATES) + " |", "|---|---|" + "---|" * len(PLAN_CANDIDATES)]
+    found = False
+    for name, m in methods.items():
+        p = m["planning"] or {}
+        by_frame: dict[str, dict[str, str]] = {}
+        for c in p.get("collisions", []):
+            steps = (", ".join(f"{t:g}" for t in c[k]) or "–" for k in ("vad_s", "box_s"))
+            by_frame.setdefault(c["frame"], {})[c["candidate"]] = " / ".join(steps)
+        for frame, cells in by_frame.items():
+            row = [cells.get(c, "–") if c in p else "n/a" for c in PLAN_CANDIDATES]
+            lines.append(f"| {name} | {frame} | " + " | ".join(row) + " |")
+            found = True
+    return [*lines, ""] if found else []
 
 
 def table(headers: Sequence[str], rows: Sequence[tuple[str, Sequence[Cell]]], cols: Sequence[Column]) -> list[str]:
