@@ -161,7 +161,8 @@ def test_map_prediction_whose_nearest_truth_is_taken_is_a_false_positive():
 # motion
 
 
-def motion_case(offsets: np.ndarray, xy=((10.0, 0.0), (-10.0, 5.0)), score=1.0, extra_fp: int = 0):
+def motion_case(offsets: np.ndarray, xy=((10.0, 0.0), (-10.0, 5.0)), score=1.0, extra_fp: int = 0,
+                acc: MotionAccumulator | None = None):
     """True agents moving at 2 m/s along x; predictions = truth + offsets [A, K, T, 2]."""
     xy = np.asarray(xy, float)
     t = 0.5 * np.arange(1, MOTION_STEPS + 1)
@@ -173,9 +174,31 @@ def motion_case(offsets: np.ndarray, xy=((10.0, 0.0), (-10.0, 5.0)), score=1.0, 
     pred = agent_set(np.concatenate([xy, np.full((extra_fp, 2), 30.0)]), score=score)
     trajs = np.zeros((32, offsets.shape[1], MOTION_STEPS, 2), np.float32)
     trajs[:len(xy)] = future[:len(xy), None] + offsets
-    acc = MotionAccumulator()
+    acc = MotionAccumulator() if acc is None else acc
     acc.add(pred, MotionForecast(trajs, np.ones((32, offsets.shape[1]), np.float32)), gt, future, mask)
     return acc.result()["car"]
+
+
+def test_motion_metrics_of_resampled_frames():
+    """``result(frames)`` scores the frames given, repeats counted (a bootstrap resample)."""
+    acc = MotionAccumulator()
+    motion_case(np.zeros((2, 1, MOTION_STEPS, 2)), acc=acc)  # frame 0: exact
+    motion_case(np.full((2, 1, MOTION_STEPS, 2), 3.0), acc=acc)  # frame 1: 4.2 m off, misses
+    assert acc.frames == 2 and acc.result([0, 1]) == acc.result()
+    assert 0.0 < acc.result()["car"]["MR"] < 1.0  # a running mean along the recall curve, not 0.5
+    twice = acc.result(np.array([1, 1]))["car"]
+    assert twice["MR"] == 1.0 and twice["num_gt"] == 4 and twice["EPA"] == 0.0
+    assert acc.result([0])["car"]["MR"] == 0.0
+
+
+def test_paired_bootstrap_interval():
+    from sparseworld.evaluation.bootstrap import paired_interval
+
+    assert paired_interval(0, lambda idx: 0.0) is None
+    assert paired_interval(20, lambda idx: 0.25) == [0.25, 0.25]
+    d = np.r_[np.ones(10), np.zeros(30)]  # per-frame differences: mean 0.25, standard error 0.068
+    low, high = paired_interval(len(d), lambda idx: d[idx].mean())
+    assert 0.0 < low < 0.25 < high and high - low == pytest.approx(2 * 1.96 * np.sqrt(0.25 * 0.75 / 40), rel=0.3)
 
 
 def test_a_perfect_motion_gives_zero_ade_and_full_epa():
@@ -282,6 +305,24 @@ def test_collisions_count_only_where_the_true_trajectory_is_free():
     assert same.result()["ground_truth"]["collision_box"]["3s"] == pytest.approx(4 / 6)
     assert same.result()["selected"]["collision_box"]["3s"] == 0.0
     assert same.result()["selected"]["collision_vad"]["3s"] == 0.0 and same.result()["collisions"] == []
+
+
+def test_a_candidate_against_the_base_plan_gets_a_paired_interval():
+    straight4 = np.stack([2.0 * np.arange(1, 7), np.zeros(6)], 1)
+    hit, clear = planning_frame(ego_v=2.0), planning_frame(ego_v=4.0, car_x=40.0)
+    acc = PlanningAccumulator()
+    acc.add(plan_from(selected=straight4, base=hit.gt.ego_future[:, :2]), hit.gt, hit.ego.center_offset)
+    for _ in range(3):
+        truth = clear.gt.ego_future[:, :2]
+        acc.add(plan_from(selected=truth, base=truth), clear.gt, clear.ego.center_offset)
+    ci = acc.result()["selected"]["vs_base_interval"]
+    assert ci["collision_box"][0] == 0.0 and ci["collision_box"][1] > 0.0  # only the selected plan collides
+    assert ci["L2"][0] >= 0.0 and ci["L2"][1] > 0.0  # and it is off the true path in that frame
+    same = PlanningAccumulator()
+    same.add(plan_from(selected=straight4, base=straight4), hit.gt, hit.ego.center_offset)
+    assert same.result()["selected"]["vs_base_interval"] == {k: [0.0, 0.0] for k in ("L2", "collision_vad",
+                                                                                       "collision_box")}
+    assert "vs_base_interval" not in same.result()["base"]
 
 
 def test_l2_at_k_seconds_is_the_mean_over_the_first_2k_steps_and_short_futures_are_skipped():

@@ -59,3 +59,15 @@ def test_the_sample_sizes_behind_the_rates_are_given():
     found = check_targets(methods)
     assert found[1]["detail"].endswith("0.150 refined vs 0.200 base (n = 816 agent instances)")
     assert found[2]["detail"].endswith("(n = 54 frames)")
+
+
+def test_the_paired_intervals_of_the_differences_are_given():
+    plan = _plan(0.02, 0.01, 1.0, 1.0)
+    plan["refined"]["vs_base_interval"] = {"collision_vad": [-0.02, 0.001], "collision_box": None}
+    methods = _methods(0.9, 0.15, plan)
+    methods["eager"]["base_motion"]["car"]["num_gt"] = 816
+    methods["eager"]["motion_vs_base_interval"] = {"car": [-0.08, -0.01], "pedestrian": None}
+    found = check_targets(methods)
+    assert found[1]["detail"].endswith("(n = 816 agent instances; difference 95% CI [-0.080, -0.010])")
+    assert "vad collisions 1.00% refined vs 2.00% base (difference 95% CI [-2.000, +0.100] points); box " \
+           "collisions 1.00% refined vs 2.00% base; L2" in found[2]["detail"]

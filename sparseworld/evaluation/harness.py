@@ -31,7 +31,8 @@ from sparseworld.runtime.scenes import load_scene, scene_files
 
 from .detection import DetectionAccumulator
 from .mapping import MapAccumulator
-from .motion import MotionAccumulator
+from .bootstrap import paired_interval
+from .motion import MOTION_GROUPS, MotionAccumulator
 from .planning import PlanningAccumulator
 from .references import REFERENCES, Predictor
 
@@ -129,10 +130,25 @@ class MethodMetrics:
                                        "map_mAP": retention([r["mAP"] for r in maps])}},
             "motion": self.motion.result() if self.motion else None,
             "base_motion": self.base_motion.result() if self.base_motion else None,
+            "motion_vs_base_interval": self._motion_vs_base(),
             "planning": self.planning.result() if self.planning else None,
             "frames": self.frames,
             "predict_ms": 1000.0 * self.seconds / max(self.frames, 1),
         }
+
+
+    def _motion_vs_base(self) -> dict[str, list[float] | None] | None:
+        """Paired bootstrap intervals of (refined - base) miss rate per motion group, over frames."""
+        if not (self.motion and self.base_motion):
+            return None
+
+        def diff(group: str):
+            def at(idx: np.ndarray) -> float | None:
+                refined, base = self.motion.result(idx)[group], self.base_motion.result(idx)[group]
+                return None if refined is None or base is None else refined["MR"] - base["MR"]
+            return at
+
+        return {g: paired_interval(self.motion.frames, diff(g)) for g in MOTION_GROUPS}
 
 
 def retention(scores: list[float | None]) -> list[float | None]:

@@ -54,10 +54,14 @@ class MotionAccumulator:
     def __init__(self) -> None:
         self._table = class_table(MOTION_GROUPS)
         self._ranges = np.array([GROUP_RANGE[g] for g in MOTION_GROUPS])
-        n = len(MOTION_GROUPS)
-        self._npos, self._hits, self._fp = (np.zeros(n, dtype=np.int64) for _ in range(3))
-        self._cls, self._score, self._tp = [np.zeros(0, np.int64)], [np.zeros(0)], [np.zeros(0, bool)]
-        self._err = [np.zeros((0, len(MOTION_ERRORS)))]
+        # per frame: ground truths, hits and false positives per group; each detection's group,
+        # score, true-positive flag and errors
+        self._frames: list[tuple[np.ndarray, ...]] = []
+
+    @property
+    def frames(self) -> int:
+        """Frames added so far."""
+        return len(self._frames)
 
     def add(self, agents: AgentSet, motion: MotionForecast, gt: AgentSet, future: np.ndarray,
             future_mask: np.ndarray) -> None:
@@ -65,7 +69,6 @@ class MotionAccumulator:
         ``[S, 12, 2]`` (current ego frame) and masks ``[S, 12]``."""
         p, pc = select_agents(agents, self._table, self._ranges, np.zeros(2))
         g, gc = select_agents(gt, self._table, self._ranges, np.zeros(2))
-        self._npos += np.bincount(gc, minlength=len(MOTION_GROUPS))
         dist = np.linalg.norm(centers(agents, p)[:, None] - centers(gt, g)[None], axis=-1)  # [P, G]
         dist[pc[:, None] != gc[None, :]] = np.inf
         near = dist < MATCH_THRESHOLD
@@ -81,18 +84,20 @@ class MotionAccumulator:
         tp = j >= 0
         e = np.full((len(p), len(MOTION_ERRORS)), np.nan)
         e[tp] = err[np.flatnonzero(tp), j[tp]]
-        self._hits += np.bincount(pc[match[1] >= 0], minlength=len(MOTION_GROUPS))
-        self._fp += np.bincount(pc[~tp], minlength=len(MOTION_GROUPS))
-        self._cls.append(pc)
-        self._score.append(score)
-        self._tp.append(tp)
-        self._err.append(e)
+        n = len(MOTION_GROUPS)
+        self._frames.append((np.bincount(gc, minlength=n), np.bincount(pc[match[1] >= 0], minlength=n),
+                             np.bincount(pc[~tp], minlength=n), pc, score, tp, e))
 
-    def result(self) -> dict:
-        cls, score, tp, err = (np.concatenate(x) for x in (self._cls, self._score, self._tp, self._err))
+    def result(self, frames: np.ndarray | None = None) -> dict:
+        """Per group; ``frames``: the frames (indices in the order added, repeats allowed) to score
+        instead of all (a bootstrap resample)."""
+        rows = self._frames if frames is None else [self._frames[i] for i in frames]
+        npos_all, hits, fp = (sum((r[k] for r in rows), np.zeros(len(MOTION_GROUPS), np.int64)) for k in range(3))
+        empty = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool), np.zeros((0, len(MOTION_ERRORS))))
+        cls, score, tp, err = (np.concatenate([e] + [r[k] for r in rows]) for k, e in enumerate(empty, start=3))
         out: dict = {}
         for c, name in enumerate(MOTION_GROUPS):
-            npos = int(self._npos[c])
+            npos = int(npos_all[c])
             if npos == 0:
                 out[name] = None
                 continue
@@ -101,7 +106,7 @@ class MotionAccumulator:
             conf = ranked_confidence(score[o])
             _, confidence = pr_curve(tp[o], conf, npos)
             row = {m: tp_error(confidence, conf[tp[o]], err[o[tp[o]], i]) for i, m in enumerate(MOTION_ERRORS)}
-            row["EPA"] = float((self._hits[c] - EPA_FP_WEIGHT * self._fp[c]) / npos)
-            row.update(num_gt=npos, num_pred=len(sel), true_positives=int(tp[sel].sum()), hits=int(self._hits[c]))
+            row["EPA"] = float((hits[c] - EPA_FP_WEIGHT * fp[c]) / npos)
+            row.update(num_gt=npos, num_pred=len(sel), true_positives=int(tp[sel].sum()), hits=int(hits[c]))
             out[name] = row
         return out

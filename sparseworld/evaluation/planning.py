@@ -31,12 +31,15 @@ not obstacles.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from sparseworld.runtime.frames import GroundTruth
 from sparseworld.runtime.predictions import PLAN_CANDIDATES, EgoPlan, decode_boxes
 from sparseworld.runtime.spec import AGENT_CLASSES, KEYFRAME_DT, PLAN_STEPS
+
+from .bootstrap import paired_interval
 
 EGO_LENGTH, EGO_WIDTH = 4.084, 1.85  # VAD / SparseDrive ego footprint
 BEV_HALF_RANGE, BEV_RESOLUTION = 50.0, 0.5  # VAD's 200 x 200 raster
@@ -140,7 +143,8 @@ class PlanningAccumulator:
     under each protocol)."""
 
     def __init__(self) -> None:
-        self._rows: dict[str, list[np.ndarray]] = {c: [] for c in PLAN_CANDIDATES}  # [3, T]: L2, VAD, box
+        # per candidate and frame (index of the frame among those scored): [3, T] L2, VAD, box
+        self._rows: dict[str, dict[int, np.ndarray]] = {c: {} for c in PLAN_CANDIDATES}
         self._gt: list[np.ndarray] = []  # [2, T]: the ground truth's own collisions
         self.collisions: list[dict] = []
         self.skipped = 0  # frames without a complete ego future
@@ -159,7 +163,7 @@ class PlanningAccumulator:
         for k, name in enumerate(names, start=1):
             l2 = np.linalg.norm(trajs[k] - truth, axis=-1)
             counted = hits[k] & ~hits[0]
-            self._rows[name].append(np.concatenate([l2[None], counted]))
+            self._rows[name][len(self._gt) - 1] = np.concatenate([l2[None], counted])
             if counted.any():
                 vad, box = ([KEYFRAME_DT * (i + 1) for i in np.flatnonzero(c)] for c in counted)
                 self.collisions.append({"frame": frame, "candidate": name, "vad_s": vad, "box_s": box})
@@ -168,10 +172,12 @@ class PlanningAccumulator:
         out: dict = {}
         for name, rows in self._rows.items():
             if rows:
-                per_step = np.mean(rows, axis=0)  # [3, T]
+                per_step = np.mean(list(rows.values()), axis=0)  # [3, T]
                 out[name] = {key: _at_seconds(per_step[i])
                              for i, key in enumerate(("L2", "collision_vad", "collision_box"))}
                 out[name]["frames"] = len(rows)
+                if name != "base" and self._rows["base"]:
+                    out[name]["vs_base_interval"] = self._vs_base(name)
         if self._gt:
             gt_steps = np.mean(self._gt, axis=0)
             out["ground_truth"] = {"collision_vad": _at_seconds(gt_steps[0]), "collision_box": _at_seconds(gt_steps[1]),
@@ -179,6 +185,20 @@ class PlanningAccumulator:
         out["skipped_frames"] = self.skipped
         out["collisions"] = self.collisions
         return out
+
+
+    def _vs_base(self, name: str) -> dict[str, list[float] | None]:
+        """Paired bootstrap intervals of (candidate - base) for L2 and both collision rates
+        (the averages over 1-3 s), over the frames that have both."""
+        both = sorted(self._rows[name].keys() & self._rows["base"].keys())
+        pair = np.array([[self._rows[name][f], self._rows["base"][f]] for f in both])  # [F, 2, 3, T]
+
+        def diff(i: int) -> Callable[[np.ndarray], float]:
+            return lambda idx: (_at_seconds(pair[idx, 0, i].mean(0))["avg"]
+                                - _at_seconds(pair[idx, 1, i].mean(0))["avg"])
+
+        return {key: paired_interval(len(both), diff(i))
+                for i, key in enumerate(("L2", "collision_vad", "collision_box"))}
 
 
 def _at_seconds(per_step: np.ndarray) -> dict[str, float]:

@@ -18,6 +18,7 @@ whose inputs are missing (no references, no base motion) is not listed.
 """
 from __future__ import annotations
 
+from .bootstrap import LEVEL
 from .references import REFERENCES
 
 L2_ALLOWANCE = 1.05
@@ -33,7 +34,7 @@ def check_targets(methods: dict) -> list[dict]:
         if refs:
             out.append(_forecast(name, m, {r: methods[r] for r in refs}))
         if m.get("motion") and m.get("base_motion"):
-            out.append(_motion(name, m["motion"], m["base_motion"]))
+            out.append(_motion(name, m["motion"], m["base_motion"], m.get("motion_vs_base_interval") or {}))
         plan = m.get("planning") or {}
         for cand in ("refined", "selected"):
             if "base" in plan and cand in plan:
@@ -61,18 +62,32 @@ def _forecast(name: str, m: dict, refs: dict) -> dict:
             "passed": passed, "detail": detail}
 
 
-def _motion(name: str, refined: dict, base: dict) -> dict:
+def _motion(name: str, refined: dict, base: dict, intervals: dict) -> dict:
     groups = [g for g in refined if refined[g] and base.get(g)]
     parts = [f"{g} MR {refined[g]['MR']:.3f} refined vs {base[g]['MR']:.3f} base"
-             + _count(base[g], "num_gt", "agent instances") for g in groups]
+             + _notes(_count(base[g], "num_gt", "agent instances"), _interval(intervals.get(g))) for g in groups]
     passed = bool(groups) and all(refined[g]["MR"] < base[g]["MR"] for g in groups)
     return {"method": name, "target": "refined motion misses less than the baseline head's",
             "passed": passed, "detail": "; ".join(parts)}
 
 
+def _notes(*notes: str) -> str:
+    """`` (a; b)`` of the notes that are not empty."""
+    kept = [n for n in notes if n]
+    return f" ({'; '.join(kept)})" if kept else ""
+
+
+def _interval(low_high: list[float] | None, scale: float = 1.0, unit: str = "") -> str:
+    """The paired bootstrap interval of a difference (``evaluation/bootstrap.py``), when known."""
+    if not low_high:
+        return ""
+    low, high = (scale * v for v in low_high)
+    return f"difference {100 * LEVEL:.0f}% CI [{low:+.3f}, {high:+.3f}]{unit}"
+
+
 def _count(metrics: dict, key: str, what: str) -> str:
     """The sample size behind a rate (small sets move it in large steps), when the metrics carry it."""
-    return f" (n = {metrics[key]} {what})" if key in metrics else ""
+    return f"n = {metrics[key]} {what}" if key in metrics else ""
 
 
 _PLAN_TARGETS = {"refined": "the planning refiner (trained with SCL)", "selected": "the ATS-selected plan (SCL at inference)"}
@@ -83,9 +98,10 @@ def _planning(name: str, plan: dict, cand: str) -> dict:
     cols = {p: (other[p]["avg"], base[p]["avg"]) for p in ("collision_vad", "collision_box")}
     l2_ratio = other["L2"]["avg"] / max(base["L2"]["avg"], 1e-9)
     passed = all(r < b for r, b in cols.values()) and l2_ratio <= L2_ALLOWANCE
+    ci = other.get("vs_base_interval") or {}
     detail = "; ".join(f"{p.split('_')[1]} collisions {100 * r:.2f}% {cand} vs {100 * b:.2f}% base"
-                       for p, (r, b) in cols.items())
+                       + _notes(_interval(ci.get(p), 100.0, " points")) for p, (r, b) in cols.items())
     detail += f"; L2 {other['L2']['avg']:.2f} m vs {base['L2']['avg']:.2f} m ({l2_ratio:.3f}x, at most {L2_ALLOWANCE}x)"
-    detail += _count(base, "frames", "frames")
+    detail += _notes(_count(base, "frames", "frames"))
     return {"method": name, "target": f"{_PLAN_TARGETS[cand]} collides less than the base trajectory without "
             "raising L2 more than 5%", "passed": passed, "detail": detail}
