@@ -200,6 +200,23 @@ def test_resume_continues_exactly_and_a_seed_is_deterministic(cache, tmp_path):
     assert not torch.equal(wa["baseline_head.plan.reg.0.weight"], wd["baseline_head.plan.reg.0.weight"])
 
 
+def test_frozen_parameters_keep_the_values_their_stage_starts_them_with(cache, tmp_path):
+    from sparseworld.runtime.errors import SparseWorldError
+    Trainer(_config(cache, stages=(1,), steps=(2, 1, 1)), tmp_path / "a.safetensors", threads=1, progress=False).run()
+    tc = _config(cache, stages=(3,), steps=(1, 1, 3), freeze=("motion_refiner.motion",))
+    Trainer(tc, tmp_path / "b.safetensors", init=tmp_path / "a.safetensors", threads=1, progress=False).run()
+    w = _weights(tmp_path / "b.safetensors")
+    heads = [k for k in w if k.startswith("motion_refiner.motion.")]
+    # stage 3 starts the refined motion's head as a copy of the baseline head's, and there it stays
+    assert heads and all(torch.equal(w[k], w[k.replace("motion_refiner", "baseline_head", 1)]) for k in heads)
+    # the rest of the stage trains: the refiner core's zero-started residual projections moved
+    assert w["motion_refiner.core.layers.0.temporal.attn.out.weight"].abs().sum() > 0
+    assert not torch.equal(w["planning_refiner.plan.reg.0.weight"], w["baseline_head.plan.reg.0.weight"])
+    with pytest.raises(SparseWorldError, match="--freeze motion_refiner.moton: no parameter starts with it"):
+        Trainer(_config(cache, freeze=("motion_refiner.moton",)), tmp_path / "c.safetensors", threads=1,
+                progress=False)
+
+
 def test_training_state_refuses_a_model_checkpoint(cache, tmp_path):
     from sparseworld.runtime.errors import SparseWorldError
     t = Trainer(_config(cache, stages=(1,), steps=(1, 1, 1)), tmp_path / "m.safetensors", threads=1, progress=False)

@@ -95,6 +95,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     s.add_argument("--loss-weight", nargs="+", default=[], metavar="NAME=W",
                    help="override loss weights, e.g. --loss-weight scl=0.3 (names: the fields of "
                         "losses.LossWeights)")
+    s.add_argument("--freeze", nargs="+", default=[], metavar="PREFIX",
+                   help="keep the parameters whose name (stage.module..., as in the checkpoint) starts with "
+                        "PREFIX as the stage starts them, e.g. motion_refiner.motion (the refined motion's head, "
+                        "copied from the baseline head)")
     s.add_argument("--theta", type=float, default=THETA,
                    help=f"safety margin of the Safety-Critical Loss, m (default {THETA})")
     s.add_argument("--val-every", type=int, default=schedule.VAL_EVERY,
@@ -171,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
                          lr=_per_stage(args.lr, "--lr"), weight_decay=args.weight_decay, warmup=args.warmup,
                          clip=args.clip, seed=args.seed, oracle_offsets=tuple(args.oracle_offsets), theta=args.theta,
                          val_every=args.val_every, log_every=args.log_every, save_every=args.save_every,
-                         cache=str(args.cache), weights=_loss_weights(args.loss_weight))
+                         cache=str(args.cache), weights=_loss_weights(args.loss_weight), freeze=tuple(args.freeze))
         trainer = Trainer(tc, out, state_path=args.state, init=args.init, threads=threads,
                           progress=not args.no_progress, d=d)
     path = trainer.run()

@@ -93,6 +93,7 @@ class TrainConfig:
     save_every: int = schedule.SAVE_EVERY
     cache: str = schedule.CACHE
     weights: L.LossWeights = field(default_factory=L.LossWeights)
+    freeze: tuple[str, ...] = ()  # parameters ("stage.module...") starting with one of these stay as they start
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -103,6 +104,7 @@ class TrainConfig:
         d["weights"] = L.LossWeights(**d["weights"])
         for k in ("data", "val", "stages", "steps", "batch", "lr", "oracle_offsets"):
             d[k] = tuple(d[k])
+        d["freeze"] = tuple(d.get("freeze", ()))  # absent in records before it existed
         return cls(**d)
 
 
@@ -548,6 +550,10 @@ class Trainer:
                                        f"'{self.cfg.name}'")
         else:
             self.stages = build_stages(self.cfg, seed=tc.seed)
+        names = [f"{n}.{k}" for n, s in self.stages.items() for k, _ in s.named_parameters()]
+        unknown = [f for f in tc.freeze if not any(n.startswith(f) for n in names)]
+        if unknown:
+            raise SparseWorldError(f"--freeze {unknown[0]}: no parameter starts with it (e.g. {names[0]})")
         self.store = SequenceStore(tc.cache, self.cfg, DataConfig(oracle_offsets=tc.oracle_offsets))
         self.keys = parse_sources(tc.data, self.cfg, tc.oracle_offsets)
         self.val_keys = parse_sources(tuple(f"{v}@0" if "@" not in v else v for v in tc.val), self.cfg,
@@ -569,9 +575,15 @@ class Trainer:
     # --- setup of a stage
 
     def _trainable(self, stage: int) -> list[nn.Parameter]:
+        """The stage's parameters, less those ``tc.freeze`` names; only these get gradients."""
         for name, s in self.stages.items():
             s.requires_grad_(name in TRAINED[stage])
-        return [p for name in TRAINED[stage] for p in self.stages[name].parameters()]
+        out = []
+        for name in TRAINED[stage]:
+            for key, p in self.stages[name].named_parameters():
+                p.requires_grad_(not f"{name}.{key}".startswith(self.tc.freeze))
+                out += [p] if p.requires_grad else []
+        return out
 
     def _begin_stage(self, stage: int) -> None:
         i = stage - 1
