@@ -29,9 +29,9 @@ from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.predictions import FORECAST_HORIZONS, Prediction, at_horizon, check_prediction
 from sparseworld.runtime.scenes import load_scene, scene_files
 
+from .bootstrap import paired_interval
 from .detection import DetectionAccumulator
 from .mapping import MapAccumulator
-from .bootstrap import paired_interval
 from .motion import MOTION_GROUPS, MotionAccumulator
 from .planning import PlanningAccumulator
 from .references import REFERENCES, Predictor
@@ -135,7 +135,6 @@ class MethodMetrics:
             "frames": self.frames,
             "predict_ms": 1000.0 * self.seconds / max(self.frames, 1),
         }
-
 
     def _motion_vs_base(self) -> dict[str, list[float] | None] | None:
         """Paired bootstrap intervals of (refined - base) miss rate per motion group, over frames."""

@@ -47,6 +47,7 @@ RASTER_CLASSES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")  # VAD's vehicle and human
 STATIONARY_PLAN = 0.5  # m: SparseDrive's get_yaw points a plan this short forward
 HEADING_MIN_STEP = 0.5 * KEYFRAME_DT  # m per step: slower obstacles keep their last heading
 SECONDS = (1, 2, 3)
+PLAN_METRICS = ("L2", "collision_vad", "collision_box")  # per candidate, in the order of the per-frame rows
 
 
 @dataclass
@@ -143,7 +144,7 @@ class PlanningAccumulator:
     under each protocol)."""
 
     def __init__(self) -> None:
-        # per candidate and frame (index of the frame among those scored): [3, T] L2, VAD, box
+        # per candidate and frame (index of the frame among those scored): [3, T], PLAN_METRICS
         self._rows: dict[str, dict[int, np.ndarray]] = {c: {} for c in PLAN_CANDIDATES}
         self._gt: list[np.ndarray] = []  # [2, T]: the ground truth's own collisions
         self.collisions: list[dict] = []
@@ -173,8 +174,7 @@ class PlanningAccumulator:
         for name, rows in self._rows.items():
             if rows:
                 per_step = np.mean(list(rows.values()), axis=0)  # [3, T]
-                out[name] = {key: _at_seconds(per_step[i])
-                             for i, key in enumerate(("L2", "collision_vad", "collision_box"))}
+                out[name] = {key: _at_seconds(per_step[i]) for i, key in enumerate(PLAN_METRICS)}
                 out[name]["frames"] = len(rows)
                 if name != "base" and self._rows["base"]:
                     out[name]["vs_base_interval"] = self._vs_base(name)
@@ -186,7 +186,6 @@ class PlanningAccumulator:
         out["collisions"] = self.collisions
         return out
 
-
     def _vs_base(self, name: str) -> dict[str, list[float] | None]:
         """Paired bootstrap intervals of (candidate - base) for L2 and both collision rates
         (the averages over 1-3 s), over the frames that have both."""
@@ -197,8 +196,7 @@ class PlanningAccumulator:
             return lambda idx: (_at_seconds(pair[idx, 0, i].mean(0))["avg"]
                                 - _at_seconds(pair[idx, 1, i].mean(0))["avg"])
 
-        return {key: paired_interval(len(both), diff(i))
-                for i, key in enumerate(("L2", "collision_vad", "collision_box"))}
+        return {key: paired_interval(len(both), diff(i)) for i, key in enumerate(PLAN_METRICS)}
 
 
 def _at_seconds(per_step: np.ndarray) -> dict[str, float]:
