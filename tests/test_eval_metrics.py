@@ -184,7 +184,7 @@ def test_motion_metrics_of_resampled_frames():
     acc = MotionAccumulator()
     motion_case(np.zeros((2, 1, MOTION_STEPS, 2)), acc=acc)  # frame 0: exact
     motion_case(np.full((2, 1, MOTION_STEPS, 2), 3.0), acc=acc)  # frame 1: 4.2 m off, misses
-    assert acc.frames == 2 and acc.result([0, 1]) == acc.result()
+    assert len(acc.store) == 2 and acc.result([0, 1]) == acc.result()
     assert 0.0 < acc.result()["car"]["MR"] < 1.0  # a running mean along the recall curve, not 0.5
     twice = acc.result(np.array([1, 1]))["car"]
     assert twice["MR"] == 1.0 and twice["num_gt"] == 4 and twice["EPA"] == 0.0

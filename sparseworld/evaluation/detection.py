@@ -25,6 +25,7 @@ from sparseworld.runtime.predictions import decode_boxes
 from sparseworld.runtime.spec import AGENT_CLASSES
 
 from .matching import average_precision, greedy_match, pr_curve, ranked_confidence, tp_error
+from .store import FrameStore
 
 DETECTION_CLASSES = ("VEHICLE", "PEDESTRIAN", "CYCLIST", "TRAFFIC_CONE", "TRAFFIC_BARRIER")
 # nuScenes class_range (m from the ego) of car, pedestrian, bicycle, traffic_cone, barrier.
@@ -78,15 +79,16 @@ class DetectionAccumulator:
     def __init__(self) -> None:
         self._table = class_table({c: (c,) for c in DETECTION_CLASSES})
         self._ranges = np.array([CLASS_RANGE[c] for c in DETECTION_CLASSES])
-        self._npos = np.zeros(len(DETECTION_CLASSES), dtype=np.int64)
-        self._cls, self._score = [np.zeros(0, np.int64)], [np.zeros(0)]
-        self._tp, self._err = [np.zeros((0, len(DIST_THRESHOLDS)), bool)], [np.zeros((0, len(TP_ERRORS)))]
+        # per frame: ground truths per class; each prediction's class, score, matches per
+        # threshold and TP errors
+        self.store = FrameStore((len(DETECTION_CLASSES),), [((), np.int64), ((), np.float64),
+                                                            ((len(DIST_THRESHOLDS),), bool),
+                                                            ((len(TP_ERRORS),), np.float64)])
 
     def add(self, pred: AgentSet, gt: AgentSet, ego_xy: np.ndarray) -> None:
         """One frame: predictions and ground truth at the same time, the ego's position then."""
         p, pc = select_agents(pred, self._table, self._ranges, ego_xy)
         g, gc = select_agents(gt, self._table, self._ranges, ego_xy)
-        self._npos += np.bincount(gc, minlength=len(DETECTION_CLASSES))
         dist = np.linalg.norm(centers(pred, p)[:, None] - centers(gt, g)[None], axis=-1)  # [P, G]
         dist[pc[:, None] != gc[None, :]] = np.inf
         thresholds = np.array(DIST_THRESHOLDS)[:, None, None]
@@ -97,18 +99,15 @@ class DetectionAccumulator:
         ok = j >= 0
         barrier = pc[ok] == DETECTION_CLASSES.index("TRAFFIC_BARRIER")
         err[ok] = tp_errors(pred, p[ok], gt, g[j[ok]], barrier)
-        self._cls.append(pc)
-        self._score.append(score)
-        self._tp.append((match >= 0).T)
-        self._err.append(err)
+        self.store.add(np.bincount(gc, minlength=len(DETECTION_CLASSES)), pc, score, (match >= 0).T, err)
 
-    def result(self) -> dict:
-        cls, score = np.concatenate(self._cls), np.concatenate(self._score)
-        tp, err = np.concatenate(self._tp), np.concatenate(self._err)
+    def result(self, frames: np.ndarray | None = None) -> dict:
+        """mAP, TP errors and NDS; ``frames``: score these frames instead of all (``FrameStore.gather``)."""
+        npos_all, (cls, score, tp, err) = self.store.gather(frames)
         k_tp = DIST_THRESHOLDS.index(TP_THRESHOLD)
         out: dict = {"num_gt": {}, "num_pred": {}, "AP": {}, "class_errors": {}, "skipped": []}
         for c, name in enumerate(DETECTION_CLASSES):
-            npos = int(self._npos[c])
+            npos = int(npos_all[c])
             sel = np.flatnonzero(cls == c)
             out["num_gt"][name], out["num_pred"][name] = npos, len(sel)
             if npos == 0:

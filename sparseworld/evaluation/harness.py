@@ -147,7 +147,7 @@ class MethodMetrics:
                 return None if refined is None or base is None else refined["MR"] - base["MR"]
             return at
 
-        return {g: paired_interval(self.motion.frames, diff(g)) for g in MOTION_GROUPS}
+        return {g: paired_interval(len(self.motion.store), diff(g)) for g in MOTION_GROUPS}
 
 
 def retention(scores: list[float | None]) -> list[float | None]:

@@ -17,6 +17,8 @@ import numpy as np
 from sparseworld.runtime.frames import MapSet
 from sparseworld.runtime.spec import MAP_CLASSES
 
+from .store import FrameStore
+
 CHAMFER_THRESHOLDS = (0.5, 1.0, 1.5)
 
 
@@ -58,26 +60,25 @@ class MapAccumulator:
     """Matches of one horizon over many frames; ``result()`` gives AP per class and mAP."""
 
     def __init__(self) -> None:
-        self._npos = np.zeros(len(MAP_CLASSES), dtype=np.int64)
-        self._cls, self._score = [np.zeros(0, np.int64)], [np.zeros(0)]
-        self._tp = [np.zeros((0, len(CHAMFER_THRESHOLDS)), bool)]
+        # per frame: ground truths per class; each prediction's class, score and matches per threshold
+        self.store = FrameStore((len(MAP_CLASSES),), [((), np.int64), ((), np.float64),
+                                                      ((len(CHAMFER_THRESHOLDS),), bool)])
 
     def add(self, pred: MapSet, gt: MapSet) -> None:
         p, g = np.flatnonzero(pred.mask), np.flatnonzero(gt.mask)
         pc, gc = pred.cls[p], gt.cls[g]
-        self._npos += np.bincount(gc, minlength=len(MAP_CLASSES))
         dist = chamfer_matrix(pred.points[p].astype(np.float64), gt.points[g].astype(np.float64))
         dist[pc[:, None] != gc[None, :]] = np.inf
         score = pred.score[p].astype(np.float64)
-        self._cls.append(pc)
-        self._score.append(score)
-        self._tp.append(covered_match(dist, score, np.array(CHAMFER_THRESHOLDS)))
+        self.store.add(np.bincount(gc, minlength=len(MAP_CLASSES)), pc, score,
+                       covered_match(dist, score, np.array(CHAMFER_THRESHOLDS)))
 
-    def result(self) -> dict:
-        cls, score, tp = (np.concatenate(x) for x in (self._cls, self._score, self._tp))
+    def result(self, frames: np.ndarray | None = None) -> dict:
+        """AP per class and mAP; ``frames``: score these frames instead of all (``FrameStore.gather``)."""
+        npos_all, (cls, score, tp) = self.store.gather(frames)
         out: dict = {"num_gt": {}, "num_pred": {}, "AP": {}, "skipped": []}
         for c, name in enumerate(MAP_CLASSES):
-            npos = int(self._npos[c])
+            npos = int(npos_all[c])
             sel = np.flatnonzero(cls == c)
             out["num_gt"][name], out["num_pred"][name] = npos, len(sel)
             if npos == 0:

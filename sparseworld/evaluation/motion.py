@@ -25,6 +25,7 @@ from sparseworld.runtime.predictions import MotionForecast
 
 from .detection import centers, class_table, select_agents
 from .matching import greedy_match, pr_curve, ranked_confidence, tp_error
+from .store import FrameStore
 
 MOTION_GROUPS = {"car": ("VEHICLE", "CYCLIST"), "pedestrian": ("PEDESTRIAN",)}
 GROUP_RANGE = {"car": 50.0, "pedestrian": 40.0}  # nuScenes class_range of car and pedestrian
@@ -56,12 +57,8 @@ class MotionAccumulator:
         self._ranges = np.array([GROUP_RANGE[g] for g in MOTION_GROUPS])
         # per frame: ground truths, hits and false positives per group; each detection's group,
         # score, true-positive flag and errors
-        self._frames: list[tuple[np.ndarray, ...]] = []
-
-    @property
-    def frames(self) -> int:
-        """Frames added so far."""
-        return len(self._frames)
+        self.store = FrameStore((3, len(MOTION_GROUPS)), [((), np.int64), ((), np.float64), ((), bool),
+                                                          ((len(MOTION_ERRORS),), np.float64)])
 
     def add(self, agents: AgentSet, motion: MotionForecast, gt: AgentSet, future: np.ndarray,
             future_mask: np.ndarray) -> None:
@@ -85,16 +82,14 @@ class MotionAccumulator:
         e = np.full((len(p), len(MOTION_ERRORS)), np.nan)
         e[tp] = err[np.flatnonzero(tp), j[tp]]
         n = len(MOTION_GROUPS)
-        self._frames.append((np.bincount(gc, minlength=n), np.bincount(pc[match[1] >= 0], minlength=n),
-                             np.bincount(pc[~tp], minlength=n), pc, score, tp, e))
+        counts = np.stack([np.bincount(gc, minlength=n), np.bincount(pc[match[1] >= 0], minlength=n),
+                           np.bincount(pc[~tp], minlength=n)])
+        self.store.add(counts, pc, score, tp, e)
 
     def result(self, frames: np.ndarray | None = None) -> dict:
         """Per group; ``frames``: the frames (indices in the order added, repeats allowed) to score
         instead of all (a bootstrap resample)."""
-        rows = self._frames if frames is None else [self._frames[i] for i in frames]
-        npos_all, hits, fp = (sum((r[k] for r in rows), np.zeros(len(MOTION_GROUPS), np.int64)) for k in range(3))
-        empty = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool), np.zeros((0, len(MOTION_ERRORS))))
-        cls, score, tp, err = (np.concatenate([e] + [r[k] for r in rows]) for k, e in enumerate(empty, start=3))
+        (npos_all, hits, fp), (cls, score, tp, err) = self.store.gather(frames)
         out: dict = {}
         for c, name in enumerate(MOTION_GROUPS):
             npos = int(npos_all[c])
