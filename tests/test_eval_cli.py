@@ -97,3 +97,14 @@ def test_the_report_logs_colliding_plans_frame_by_frame():
     rows = [line for line in _collision_log(methods) if line.startswith("| eager")]
     assert rows == ["| eager | scene-1 at 2.0 s | – / 2.5, 3 | n/a | n/a | 3 / 3 |"]
     assert _collision_log({"const-vel": methods["const-vel"]}) == []  # no collisions: no section
+
+
+def test_a_model_method_gets_the_interval_of_its_smallest_forecast_margin(two_scenes):
+    """Constant velocity under another name stands in for a model: its map is projection's, so its
+    smallest margin is 0 (the map) on every resample too."""
+    from sparseworld.evaluation.harness import evaluate
+    from sparseworld.evaluation.references import constant_velocity, projection
+
+    methods = evaluate([two_scenes], {"projection": projection, "stand-in": constant_velocity}, progress=False)["methods"]
+    assert methods["stand-in"]["forecast_margin_interval"] == [0.0, 0.0]
+    assert "forecast_margin_interval" not in methods["projection"]

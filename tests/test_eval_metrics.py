@@ -199,6 +199,8 @@ def test_paired_bootstrap_interval():
     d = np.r_[np.ones(10), np.zeros(30)]  # per-frame differences: mean 0.25, standard error 0.068
     low, high = paired_interval(len(d), lambda idx: d[idx].mean())
     assert 0.0 < low < 0.25 < high and high - low == pytest.approx(2 * 1.96 * np.sqrt(0.25 * 0.75 / 40), rel=0.3)
+    # a statistic every resample moves the same way (here: the share of distinct frames) has no interval
+    assert paired_interval(30, lambda idx: len(np.unique(idx)) / 30) is None
 
 
 def test_a_perfect_motion_gives_zero_ade_and_full_epa():

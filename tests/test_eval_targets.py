@@ -71,3 +71,10 @@ def test_the_paired_intervals_of_the_differences_are_given():
     assert found[1]["detail"].endswith("(n = 816 agent instances; difference 95% CI [-0.080, -0.010])")
     assert "vad collisions 1.00% refined vs 2.00% base (difference 95% CI [-2.000, +0.100] points); box " \
            "collisions 1.00% refined vs 2.00% base; L2" in found[2]["detail"]
+
+
+def test_the_forecast_margin_carries_its_interval_when_there_is_one():
+    methods = _methods(0.79, 0.15, _plan(0.02, 0.01, 1.0, 1.0))
+    assert check_targets(methods)[0]["detail"].endswith("vs projection 0.790)")
+    methods["eager"]["forecast_margin_interval"] = [-0.03, 0.01]
+    assert check_targets(methods)[0]["detail"].endswith("vs projection 0.790; difference 95% CI [-0.030, +0.010])")

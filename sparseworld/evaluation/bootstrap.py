@@ -1,14 +1,20 @@
-"""How sure a difference between two of one method's outputs is, over the frames evaluated.
+"""How sure a difference between two outputs is, over the frames evaluated.
 
-The refined motion against the baseline head's, the refined or selected plan against the base
-plan: both sides come from the same frames, so a paired bootstrap resamples frames (with
-replacement, the same draw for both sides) and recomputes the difference on each resample;
-the interval is the central ``LEVEL`` of those differences (percentile method). Agents of
-one frame are not independent, so frames, not agent instances, are resampled. An interval
-that holds 0 means the evaluation cannot tell the two apart at its sample size.
+The refined motion against the baseline head's, a plan candidate against the base plan, a
+model's forecast against the best reference: both sides come from the same frames, so a
+paired bootstrap resamples frames (with replacement, the same draw for both sides) and
+recomputes the difference on each resample. Agents of one frame are not independent, so
+frames, not agent instances, are resampled. The metrics are not means over frames (AP and
+the TP-error miss rate read ranked detections along a precision-recall curve), and their
+resampled values are biased (a resample holds about 63% of the frames, some twice), so the
+interval is the bias-corrected and accelerated one (BCa, Efron 1987; acceleration from the
+leave-one-frame-out jackknife). Where every resample falls on one side of the full-sample
+difference there is no such interval, and none is reported. An interval that holds 0 means
+the evaluation cannot tell the two apart at its size.
 """
 from __future__ import annotations
 
+from statistics import NormalDist
 from typing import Callable
 
 import numpy as np
@@ -20,14 +26,25 @@ SEED = 0
 
 def paired_interval(frames: int, difference: Callable[[np.ndarray], float | None],
                     draws: int = DRAWS) -> list[float] | None:
-    """``[low, high]`` of ``difference(resampled frame indices)``; None without frames or when
-    no resample gives a value."""
-    if frames == 0:
+    """BCa ``[low, high]`` of ``difference(frame indices)``; None without frames, without a value
+    on all frames, or when the resamples do not straddle it."""
+    if frames == 0 or (full := difference(np.arange(frames))) is None:
         return None
     rng = np.random.default_rng(SEED)
-    values = [difference(rng.integers(0, frames, frames)) for _ in range(draws)]
-    values = [v for v in values if v is not None and np.isfinite(v)]
-    if not values:
+    values = np.array([v for v in (difference(rng.integers(0, frames, frames)) for _ in range(draws))
+                       if v is not None and np.isfinite(v)])
+    below = np.mean(values < full) + 0.5 * np.mean(values == full) if len(values) else 0.0
+    if not 0.0 < below < 1.0:
         return None
-    low, high = np.percentile(values, [50 * (1 - LEVEL), 50 * (1 + LEVEL)])
+    normal = NormalDist()
+    z0 = normal.inv_cdf(below)
+    everyone = np.arange(frames)
+    jack = np.array([v for v in (difference(np.delete(everyone, i)) for i in range(frames if frames > 1 else 0))
+                     if v is not None and np.isfinite(v)])
+    d = jack.mean() - jack if len(jack) else jack
+    spread = float((d ** 2).sum())
+    accel = float((d ** 3).sum()) / (6 * spread ** 1.5) if spread > 0 else 0.0
+    quantiles = [normal.cdf(z0 + (z0 + z) / (1 - accel * (z0 + z)))
+                 for z in (normal.inv_cdf((1 - LEVEL) / 2), normal.inv_cdf((1 + LEVEL) / 2))]
+    low, high = np.quantile(values, quantiles)
     return [float(low), float(high)]

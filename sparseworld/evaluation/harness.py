@@ -35,6 +35,7 @@ from .mapping import MapAccumulator
 from .motion import MOTION_GROUPS, MotionAccumulator
 from .planning import PlanningAccumulator
 from .references import REFERENCES, Predictor
+from .targets import smallest_forecast_margin
 
 # Predictors backed by trained models: the option naming their weights, the module that
 # will provide ``load_predictor(path) -> Predictor``, and what they need.
@@ -182,5 +183,24 @@ def evaluate(folders: Sequence[Path], predictors: dict[str, Predictor], cfg: Eva
                   "frames": int(sum(map(len, steps))), "horizons": list(FORECAST_HORIZONS),
                   "noise": "oracle" if cfg.noise.is_oracle else asdict(cfg.noise),
                   "seconds": perf_counter() - start},
-        "methods": {name: m.result() for name, m in metrics.items()},
+        "methods": forecast_margin_intervals({name: m.result() for name, m in metrics.items()}, metrics),
     }
+
+
+def forecast_margin_intervals(results: dict, metrics: dict[str, MethodMetrics]) -> dict:
+    """``results`` with, for each model method, the paired bootstrap interval of its smallest
+    forecast margin over the references (``targets.smallest_forecast_margin``), over that
+    horizon's frames: ``forecast_margin_interval``."""
+    refs = {r: results[r] for r in REFERENCES if r in results}
+    for name, m in results.items():
+        worst = None if name in REFERENCES or not refs else smallest_forecast_margin(m, refs)
+        if worst is None:
+            continue
+        accs = [getattr(metrics[n], worst["part"])[worst["h"]] for n in (name, worst["reference"])]
+
+        def margin(idx: np.ndarray, accs=accs, key=worst["score"]) -> float | None:
+            ours, ref = (a.result(idx)[key] for a in accs)
+            return None if ours is None or ref is None else ours - ref
+
+        m["forecast_margin_interval"] = paired_interval(len(accs[0].store), margin)
+    return results

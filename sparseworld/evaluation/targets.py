@@ -42,8 +42,10 @@ def check_targets(methods: dict) -> list[dict]:
     return out
 
 
-def _forecast(name: str, m: dict, refs: dict) -> dict:
-    worst = None  # (margin, where)
+def smallest_forecast_margin(m: dict, refs: dict) -> dict | None:
+    """Where the method's forecast is closest to (or furthest behind) the best reference: its
+    margin, part, score, horizon index and that reference; None if no horizon compares."""
+    worst = None
     for part, key in FORECAST_SCORES:
         for h, row in enumerate(m["forecast"][part]):
             if h == 0:
@@ -53,11 +55,17 @@ def _forecast(name: str, m: dict, refs: dict) -> dict:
             ours = row[key]
             if ours is None or best is None:
                 continue
-            margin = ours - best
-            if worst is None or margin < worst[0]:
-                worst = (margin, f"{part} {key} at {row['horizon']:.1f} s: {ours:.3f} vs {best_ref} {best:.3f}")
-    passed = worst is not None and worst[0] > 0
-    detail = "no comparable horizon" if worst is None else f"smallest margin {worst[0]:+.3f} ({worst[1]})"
+            if worst is None or ours - best < worst["margin"]:
+                worst = {"margin": ours - best, "part": part, "score": key, "h": h, "reference": best_ref,
+                         "where": f"{part} {key} at {row['horizon']:.1f} s: {ours:.3f} vs {best_ref} {best:.3f}"}
+    return worst
+
+
+def _forecast(name: str, m: dict, refs: dict) -> dict:
+    worst = smallest_forecast_margin(m, refs)
+    passed = worst is not None and worst["margin"] > 0
+    detail = "no comparable horizon" if worst is None else f"smallest margin {worst['margin']:+.3f}" + _notes(
+        worst["where"], _interval(m.get("forecast_margin_interval")))
     return {"method": name, "target": "forecast beats every reference at every horizon, agents and map",
             "passed": passed, "detail": detail}
 
