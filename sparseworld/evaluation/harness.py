@@ -29,7 +29,7 @@ from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.predictions import FORECAST_HORIZONS, Prediction, at_horizon, check_prediction
 from sparseworld.runtime.scenes import load_scene, scene_files
 
-from .bootstrap import paired_interval
+from .bootstrap import DRAWS, paired_interval
 from .detection import DetectionAccumulator
 from .mapping import MapAccumulator
 from .motion import MOTION_GROUPS, MotionAccumulator
@@ -178,12 +178,15 @@ def evaluate(folders: Sequence[Path], predictors: dict[str, Predictor], cfg: Eva
                     check_prediction(pred)
                     metrics[name].add(pred, truth, spent)
                 bar.update()
+    if progress:
+        print(f"eval: scoring, with bootstrap intervals ({DRAWS} resamples of the frames)", file=sys.stderr)
+    methods = forecast_margin_intervals({name: m.result() for name, m in metrics.items()}, metrics)
     return {
         "setup": {"folders": [str(f) for f in folders], "scenes": [s.scene_id for s in scenes],
                   "frames": int(sum(map(len, steps))), "horizons": list(FORECAST_HORIZONS),
                   "noise": "oracle" if cfg.noise.is_oracle else asdict(cfg.noise),
-                  "seconds": perf_counter() - start},
-        "methods": forecast_margin_intervals({name: m.result() for name, m in metrics.items()}, metrics),
+                  "seconds": perf_counter() - start},  # predicting and scoring
+        "methods": methods,
     }
 
 
