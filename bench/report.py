@@ -8,7 +8,6 @@ from sparseworld.bench.worker import BACKENDS
 from sparseworld.tables import format_table
 
 
-
 def _fmt(x, digits=1):
     return "-" if x is None else f"{x:.{digits}f}"
 

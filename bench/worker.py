@@ -32,9 +32,10 @@ from typing import Callable, TextIO
 from sparseworld.bench.measure import peak_rss_mb, rss_mb
 
 
-
 @dataclass(frozen=True)
 class Backend:
+    """One benchmarked backend, as the worker runs it and the report names it."""
+
     label: str  # as the report names it
     peak: str | None  # the matmul peak (bench/machine.py) its GFLOP/s are compared with; None: no roofline
     arena: str = "shared"  # the runtime's onnxruntime memory (runtime.sessions.ARENA_MODES)
