@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from sparseworld.bench.measure import stats
-from sparseworld.bench.worker import BACKENDS
+from sparseworld.bench.worker import BACKENDS, default_scene
 from sparseworld.runtime.errors import SparseWorldError
 
 WORKER_TIMEOUT_S = 3600  # s: the longest a worker may take to load, warm up or time its frames
@@ -161,12 +161,10 @@ def ratios(results: dict) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sparseworld.paths import shipped_scenes
-
     if not 1 <= args.rounds <= args.frames:
         raise SparseWorldError(f"--rounds must be between 1 and --frames ({args.frames}), got {args.rounds}")
     args.out.mkdir(parents=True, exist_ok=True)
-    scene = args.scene or shipped_scenes() / "nuscenes-mini" / "sd_nuscenes_scene-0061.pkl"
+    scene = args.scene or default_scene()
     if args.soak is not None:
         from sparseworld.bench.soak import run_soak
         report = run_soak(args.artifacts, args.soak, args.out, [scene.parent])

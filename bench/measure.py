@@ -1,7 +1,6 @@
 """Statistics and memory readings shared by the benchmarks."""
 from __future__ import annotations
 
-import resource
 import time
 from typing import Callable
 
@@ -29,26 +28,6 @@ def median_ms(fn: Callable[[], object], calls: int, warmup: int = 1) -> float:
     for _ in range(warmup):
         fn()
     return 1e3 * float(np.median([call_seconds(fn) for _ in range(calls)]))
-
-
-def rss_mb() -> float:
-    """Resident memory of this process now (MB), from /proc/self/statm."""
-    with open("/proc/self/statm") as f:
-        pages = int(f.read().split()[1])
-    return pages * resource.getpagesize() / 2**20
-
-
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far (MB): VmHWM of /proc/self/status.
-
-    (``getrusage``'s ru_maxrss is not used: a child started by a large parent can inherit the
-    parent's high-water mark across fork and exec.)
-    """
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    raise OSError("no VmHWM in /proc/self/status")
 
 
 def growth_exponent(x: list[float], y: list[float]) -> float:

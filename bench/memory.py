@@ -13,18 +13,7 @@ import argparse
 import ctypes
 from pathlib import Path
 
-
-def _status(key: str) -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) / 1024
-    raise KeyError(key)
-
-
-def _reset_peak() -> None:
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")
+from sparseworld.bench.proc import peak_rss_mb, reset_peak, rss_mb
 
 
 class _MallInfo2(ctypes.Structure):
@@ -49,30 +38,30 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--scene", type=Path, default=None, help="default: the benchmark's scene-0061")
     a = p.parse_args()
-    rows = [("interpreter", _status("VmRSS"))]
+    rows = [("interpreter", rss_mb())]
     import fcl  # noqa: F401
     import numpy  # noqa: F401
     import onnxruntime  # noqa: F401
 
-    from sparseworld.bench.worker import frames_for
-    from sparseworld.paths import shipped_scenes
+    from sparseworld.bench.worker import default_scene, frames_for
     from sparseworld.runtime.runtime import Runtime
-    rows.append(("imports", _status("VmRSS")))
+    rows.append(("imports", rss_mb()))
     rt = Runtime.from_artifacts(a.artifacts, threads=a.threads, precision="int8" if a.fast else "fp32",
                                 arena=a.arena, fast_path=a.fast)
-    rows.append(("sessions", _status("VmRSS")))
-    frames = frames_for(rt.cfg, a.scene or shipped_scenes() / "nuscenes-mini" / "sd_nuscenes_scene-0061.pkl", a.frames)
+    rows.append(("sessions", rss_mb()))
+    frames = frames_for(rt.cfg, a.scene or default_scene(), a.frames)
     rt.reset()
-    rows.append(("scene and frames", _status("VmRSS")))
+    rows.append(("scene and frames", rss_mb()))
     print(f"{'phase':<22} {'RSS (MB)':>9} {'added':>7}")
     for (name, mb), prev in zip(rows, [0.0] + [r[1] for r in rows]):
         print(f"{name:<22} {mb:9.1f} {mb - prev:7.1f}")
     for i, frame in enumerate(frames):
-        before = _status("VmRSS")
-        _reset_peak()
+        before = rss_mb()
+        reset_peak()
         rt.step(frame)
-        print(f"frame {i + 1}: peak {_status('VmHWM'):.1f} MB (+{_status('VmHWM') - before:.1f} over the "
-              f"{before:.1f} before it), after it {_status('VmRSS'):.1f}")
+        peak = peak_rss_mb()
+        print(f"frame {i + 1}: peak {peak:.1f} MB (+{peak - before:.1f} over the {before:.1f} before it), "
+              f"after it {rss_mb():.1f}")
     held, used = glibc_heap_mb()
     print(f"glibc heap: {held:.1f} MB held, {used:.1f} in use, {held - used:.1f} freed but kept")
 

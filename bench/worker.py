@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TextIO
 
-from sparseworld.bench.measure import peak_rss_mb, rss_mb
+from sparseworld.bench.proc import peak_rss_mb, rss_mb
 
 
 @dataclass(frozen=True)
@@ -104,6 +104,12 @@ def make_runtime(backend: str, artifacts: Path, threads: int):
         from sparseworld.models.runner import TorchRunner
         return Runtime(manifest.config, TorchRunner(stages))
     return Runtime(manifest.config, CompiledRunner(stages))
+
+
+def default_scene() -> Path:
+    """The benchmarks' scene: shipped nuScenes-mini scene-0061."""
+    from sparseworld.paths import shipped_scenes
+    return shipped_scenes() / "nuscenes-mini" / "sd_nuscenes_scene-0061.pkl"
 
 
 def frames_for(cfg, scene_path: Path, count: int):

@@ -7,7 +7,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from sparseworld.bench.measure import growth_exponent, peak_rss_mb, rss_mb, stats  # noqa: E402
+from sparseworld.bench.measure import growth_exponent, stats  # noqa: E402
+from sparseworld.bench.proc import peak_rss_mb, rss_mb  # noqa: E402
 from sparseworld.cli import main  # noqa: E402
 
 
