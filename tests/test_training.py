@@ -74,6 +74,17 @@ def test_soft_focal_loss_and_forecast_quality():
     assert not quality.requires_grad
 
 
+def test_map_confidence_target_is_the_share_of_chamfer_thresholds_met():
+    line = torch.stack([torch.linspace(0.0, 20.0, 5), torch.zeros(5)], -1)  # points 5 m apart
+    target = torch.stack([line, line, line])[None]  # [1, 3, 5, 2]
+    pts = target + torch.tensor([[0.0], [0.75], [2.0]])[None, :, None, :] * torch.tensor([0.0, 1.0])  # 0, 0.75, 2 m off
+    score, found, valid = torch.full((1, 3), 0.6), torch.ones(1, 3, dtype=torch.bool), torch.ones(1, 3, dtype=torch.bool)
+    _, cls = L.map_forecast_loss(pts, score, target, found, valid, (-30.0, 30.0, -15.0, 15.0), torch.zeros(1, 3))
+    quality = torch.tensor([[1.0, 2.0 / 3.0, 0.0]])  # thresholds 0.5, 1, 1.5 m
+    assert cls.item() == pytest.approx(L.focal_loss(score, quality, valid).item(), rel=1e-6)
+    assert cls.item() != pytest.approx(L.focal_loss(score, found, valid).item(), rel=1e-3)
+
+
 def test_forecast_losses_mask_and_direction():
     pts = torch.rand(1, 3, 5, 2)
     target = pts.flip(-2).clone()  # the same polylines in the other point order

@@ -9,10 +9,11 @@
   polylines (targets aligned to the slots by ``data.frame_record``): focal loss on the
   confidence of every occupied slot, weighted L1 on the matched anchors, the Chamfer
   distance to the matched polylines (the distance the map AP thresholds; independent of the
-  point order and spacing). A map element's confidence target is 1 where it is still
-  perceived at that horizon; an agent's is the quality of its forecast (the share of the
-  mAP's distance thresholds it meets, ``forecast_quality``; quality focal loss), since the
-  AP ranks forecasts by confidence: a sure but misplaced forecast costs as much as a miss.
+  point order and spacing). A forecast's confidence target is its quality: the share of
+  the AP's distance thresholds it meets (agents: centre distance, ``forecast_quality``; map
+  elements: Chamfer distance, in ``map_forecast_loss``), 0 where the instance is no longer
+  perceived (quality focal loss), since the AP ranks forecasts by confidence: a sure but
+  misplaced forecast costs as much as a miss.
 
 All positions are compared in the current ego frame (predictions of the predicted ego
 frames are carried back with the rollout's own ego poses, as the runtime does).
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from sparseworld.evaluation.detection import DIST_THRESHOLDS
+from sparseworld.evaluation.mapping import CHAMFER_THRESHOLDS
 from sparseworld.runtime.spec import ANCHOR_COS, ANCHOR_SIN, ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XY
 
 from ..gia import with_fields
@@ -110,13 +112,18 @@ def focal_loss(prob: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gam
     return _mean((loss * m).sum(), m.sum())
 
 
+def thresholds_met(dist: torch.Tensor, found: torch.Tensor, thresholds: tuple[float, ...]) -> torch.Tensor:
+    """The share of ``thresholds`` the distances ``dist [...]`` fall below where ``found``, else 0;
+    no gradient."""
+    met = torch.stack([dist.detach() < th for th in thresholds], -1).to(dist.dtype).mean(-1)
+    return met * found.to(dist.dtype)
+
+
 def forecast_quality(centre: torch.Tensor, target: torch.Tensor, found: torch.Tensor) -> torch.Tensor:
     """The confidence target of forecast agents ``[B, A]``: for an agent still perceived, the
     share of the agent mAP's centre-distance thresholds its forecast centre meets (what the
     score must rank for the AP), else 0; no gradient."""
-    dist = torch.sqrt(((centre.detach() - target) ** 2).sum(-1))  # [B, A]
-    met = torch.stack([dist < th for th in DIST_THRESHOLDS], -1).to(centre.dtype).mean(-1)
-    return met * found.to(centre.dtype)
+    return thresholds_met(torch.sqrt(((centre - target) ** 2).sum(-1)), found, DIST_THRESHOLDS)
 
 
 def agent_forecast_loss(anchor, score, target, found, valid):
@@ -149,13 +156,15 @@ def map_forecast_loss(points, score, target, found, valid, bounds, pose):
     """Forecast polylines ``[B, M, Q, 2]`` (current ego frame) and confidences ``[B, M]`` of one horizon:
     Chamfer distance to the matched polyline (the prediction's points outside the map patch
     ``bounds`` at the true ego pose ``pose [B, 3]`` left out, as the evaluation crops them),
-    focal loss on the confidence."""
+    quality focal loss on the confidence towards the share of the map AP's Chamfer thresholds
+    that distance meets."""
     pos = found & valid
     local = local_points(points, pose)
     x_min, x_max, y_min, y_max = bounds
     scored = (local[..., 0] >= x_min) & (local[..., 0] <= x_max) & (local[..., 1] >= y_min) & (local[..., 1] <= y_max)
-    reg = _mean(chamfer(points, target, scored)[pos].sum(), pos.sum())
-    cls = focal_loss(score, pos, valid)
+    dist = chamfer(points, target, scored)  # [B, M]
+    reg = _mean(dist[pos].sum(), pos.sum())
+    cls = focal_loss(score, thresholds_met(dist, pos, CHAMFER_THRESHOLDS), valid)
     return reg, cls
 
 
