@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
+from time import perf_counter
 
 import numpy as np
 
@@ -180,6 +181,7 @@ def run(args: argparse.Namespace) -> int:
     from sparseworld.models.cost import stage_flops
     from sparseworld.runtime.manifest import load_manifest
 
+    started = perf_counter()
     manifest = load_manifest(args.artifacts)
     cfg = manifest.config
     machine = machine_info()
@@ -216,6 +218,7 @@ def run(args: argparse.Namespace) -> int:
     report["fast_path_flops"] = stage_flops(fast_cfg) if fast_cfg else None
     report["roofline"] = roofline(results, flops, report["fast_path_flops"], peaks, bool(bf16_hardware(machine["flags"])))
     report["targets"] = targets(report)
+    report["wall_minutes"] = (perf_counter() - started) / 60.0  # the whole run, sweeps included
     (args.out / "bench.json").write_text(json.dumps(report, indent=1))
     md = write_report(report, args.out)
     print(md.read_text())

@@ -29,7 +29,8 @@ def write_report(report: dict, out: Path) -> Path:
              f"{report['settings']['threads']} threads, config `{report['config']['name']}` "
              f"({report['config']['num_agents']} agent + {report['config']['num_map']} map slots, "
              f"{report['config']['future_steps']}-frame generation); each backend in its own process. "
-             "Latencies are medians (p50) in ms; IM is the peak resident memory of the process in MB.", "",
+             "Latencies are medians (p50) in ms; IM is the peak resident memory of the process in MB."
+             f" The run took {report['wall_minutes']:.1f} minutes.", "",
              "## Efficiency (the paper's table layout)", ""]
     rows = []
     for b, r in res.items():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 
@@ -55,10 +56,13 @@ def test_memory_probe_reports_every_phase(tiny_artifacts):
 def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     folder = tiny_artifacts[0]
     out = tmp_path / "bench"
+    start = time.perf_counter()
     assert main(["bench", "--artifacts", str(folder), "--out", str(out), "--frames", "3", "--rounds", "2",
                  "--warmup", "1", "--no-sweeps", "--backends", "pytorch-eager", "runtime-fp32",
                  "runtime-fp32-no-arena", "runtime-fp32-arena"]) == 0
+    minutes = (time.perf_counter() - start) / 60.0
     report = json.loads((out / "bench.json").read_text())
+    assert 0.5 * minutes < report["wall_minutes"] <= minutes  # the run records its own duration
     for backend in ("pytorch-eager", "runtime-fp32", "runtime-fp32-no-arena", "runtime-fp32-arena"):
         r = report["results"][backend]
         assert "error" not in r, r
@@ -80,6 +84,7 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     assert report["matmul_peak_gflops"]["ort_fp32"] == max(probes["before"]["ort_fp32"], probes["after"]["ort_fp32"])
     md = (out / "bench.md").read_text()
     assert "| method | representation | IM (MB) | IPT (ms) | IGT (ms) |" in md and "## Targets" in md
+    assert f"The run took {report['wall_minutes']:.1f} minutes." in md
 
 
 def test_roofline_and_pytorch_note_follow_the_cpu():

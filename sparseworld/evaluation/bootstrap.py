@@ -15,13 +15,29 @@ the evaluation cannot tell the two apart at its size.
 from __future__ import annotations
 
 from statistics import NormalDist
-from typing import Callable
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
 DRAWS = 500
 LEVEL = 0.95
 SEED = 0
+
+
+class Scored(Protocol):
+    """An accumulator whose result can be recomputed over a subset of its frames."""
+
+    def result(self, frames: np.ndarray | None = None) -> Any: ...
+
+
+def difference_of(ours: Scored, theirs: Scored, read: Callable[[Any], float | None]
+                  ) -> Callable[[np.ndarray], float | None]:
+    """``read(ours.result(idx)) - read(theirs.result(idx))`` as a function of the frame indices
+    (None where either side has no value): what ``paired_interval`` resamples."""
+    def at(idx: np.ndarray) -> float | None:
+        a, b = read(ours.result(idx)), read(theirs.result(idx))
+        return None if a is None or b is None else a - b
+    return at
 
 
 def paired_interval(frames: int, difference: Callable[[np.ndarray], float | None],

@@ -18,7 +18,7 @@ import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from time import perf_counter
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -29,7 +29,7 @@ from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.predictions import FORECAST_HORIZONS, Prediction, at_horizon, check_prediction
 from sparseworld.runtime.scenes import load_scene, scene_files
 
-from .bootstrap import DRAWS, paired_interval
+from .bootstrap import DRAWS, difference_of, paired_interval
 from .detection import DetectionAccumulator
 from .mapping import MapAccumulator
 from .motion import MOTION_GROUPS, MotionAccumulator
@@ -142,13 +142,11 @@ class MethodMetrics:
         if not (self.motion and self.base_motion):
             return None
 
-        def diff(group: str):
-            def at(idx: np.ndarray) -> float | None:
-                refined, base = self.motion.result(idx)[group], self.base_motion.result(idx)[group]
-                return None if refined is None or base is None else refined["MR"] - base["MR"]
-            return at
+        def miss_rate(group: str) -> Callable[[dict], float | None]:
+            return lambda r: None if r[group] is None else r[group]["MR"]
 
-        return {g: paired_interval(len(self.motion.store), diff(g)) for g in MOTION_GROUPS}
+        return {g: paired_interval(len(self.motion.store), difference_of(self.motion, self.base_motion, miss_rate(g)))
+                for g in MOTION_GROUPS}
 
 
 def retention(scores: list[float | None]) -> list[float | None]:
@@ -199,11 +197,7 @@ def forecast_margin_intervals(results: dict, metrics: dict[str, MethodMetrics]) 
         worst = None if name in REFERENCES or not refs else smallest_forecast_margin(m, refs)
         if worst is None:
             continue
-        accs = [getattr(metrics[n], worst["part"])[worst["h"]] for n in (name, worst["reference"])]
-
-        def margin(idx: np.ndarray, accs=accs, key=worst["score"]) -> float | None:
-            ours, ref = (a.result(idx)[key] for a in accs)
-            return None if ours is None or ref is None else ours - ref
-
-        m["forecast_margin_interval"] = paired_interval(len(accs[0].store), margin)
+        ours, ref = (getattr(metrics[n], worst["part"])[worst["h"]] for n in (name, worst["reference"]))
+        margin = difference_of(ours, ref, lambda r, key=worst["score"]: r[key])
+        m["forecast_margin_interval"] = paired_interval(len(ours.store), margin)
     return results
