@@ -31,8 +31,9 @@ clipping, into one safetensors checkpoint (weights + config, loads without runni
   1 baseline  the baseline head: SparseDrive's winner-take-all motion loss over 6 modes and
               the planning loss over the modes of the ground-truth command, ego status L1
   2 world     Sparse Dreamer + Future Motion Planner, baseline frozen, rolled out for f steps
-              as at inference; future agents supervised by track identity (focal + L1),
-              future map elements by matched polylines (focal + Chamfer)
+              as at inference; future agents supervised by track identity (L1), future
+              map elements by matched polylines (Chamfer), each one's confidence by the
+              share of the AP's distance thresholds its forecast meets (quality focal loss)
   3 refiners  motion and planning refiners, world model frozen, plus the Safety-Critical Loss
 
 Mode anchors come from k-means over the training trajectories before stage 1. Training
