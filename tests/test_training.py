@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -226,6 +227,30 @@ def test_frozen_parameters_keep_the_values_their_stage_starts_them_with(cache, t
     with pytest.raises(SparseWorldError, match="--freeze motion_refiner.moton: no parameter starts with it"):
         Trainer(_config(cache, freeze=("motion_refiner.moton",)), tmp_path / "c.safetensors", threads=1,
                 progress=False)
+
+
+def test_the_refiners_train_on_their_own_scenes(cache, tmp_path):
+    from sparseworld.runtime.errors import SparseWorldError
+    tc = _config(cache, data=(f"{NUSCENES_0061}@0",), refiner_data=(f"{NGSIM_SCENE}@0",), steps=(2, 2, 2))
+    t = Trainer(tc, tmp_path / "m.safetensors", threads=1, progress=False)
+    t.run()
+    # the last stage (3) streamed the refiner scenes only; the record keeps them
+    assert {Path(k.file).name for k in t.streams.keys} == {NGSIM_SCENE.name}
+    assert TrainConfig.from_json(tc.to_json()) == tc
+    _, _, info = load_checkpoint(tmp_path / "m.safetensors")
+    assert info["train_config"]["refiner_data"] == [f"{NGSIM_SCENE}@0"] and info["refiner_sequences"] == 1
+    with pytest.raises(SparseWorldError, match="validation scenes are also training scenes"):
+        Trainer(_config(cache, refiner_data=(f"{NGSIM_SCENE}@0",), val=(str(NGSIM_SCENE),)),
+                tmp_path / "v.safetensors", threads=1, progress=False)
+
+
+def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path, monkeypatch, capsys):
+    from sparseworld.cli import main
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "out" / "sumo_train").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="--refiner-data includes SUMO scenes in out/sumo_stage3; make them "
+                                         "first: sparseworld data sumo --out out/sumo_stage3 --scenes 60 --seed 2"):
+        main(["train", "--config", "tiny", "--no-progress"])
 
 
 def test_training_state_refuses_a_model_checkpoint(cache, tmp_path):

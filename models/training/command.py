@@ -16,11 +16,15 @@ from . import schedule
 NUSCENES_TRAIN = ("scene-0061", "scene-0103", "scene-0655", "scene-0796", "scene-1077")
 SUMO_TRAIN = Path("out/sumo_train")
 SUMO_COMMAND = "sparseworld data sumo --out out/sumo_train --scenes 60 --seed 1"
+# the refiners' SUMO scenes: another seed, so scenes the baseline head never saw
+SUMO_REFINERS = Path("out/sumo_stage3")
+SUMO_REFINERS_COMMAND = "sparseworld data sumo --out out/sumo_stage3 --scenes 60 --seed 2"
 
 
-def default_data() -> list[str]:
+def default_data(sumo: Path = SUMO_TRAIN) -> list[str]:
+    """The shipped model's training scenes, with the SUMO scenes of ``sumo``."""
     root = shipped_scenes()
-    return ([f"{SUMO_TRAIN}@0,2"] + [str(root / "ngsim" / "train")]
+    return ([f"{sumo}@0,2"] + [str(root / "ngsim" / "train")]
             + [str(root / "nuscenes-mini" / f"sd_nuscenes_{s}.pkl") for s in NUSCENES_TRAIN])
 
 
@@ -54,12 +58,15 @@ camera-like perception stand-in with a seed that varies with the offset.
 
 default data: {SUMO_TRAIN}@0,2 (make it with: {SUMO_COMMAND}),
 the NGSIM train split and the nuScenes-mini scenes {', '.join(NUSCENES_TRAIN[:3])},
-{', '.join(NUSCENES_TRAIN[3:])} (the other five are held out); default validation (model
-selection: each stage keeps its weights with the lowest validation loss, never trained
-on): the NGSIM val split.
+{', '.join(NUSCENES_TRAIN[3:])} (the other five are held out). Default refiner data (stage
+3): the same with the SUMO scenes of {SUMO_REFINERS} instead, made with another seed, so
+that the refiners learn to correct the baseline head's errors on scenes it never saw (on
+its own training scenes they are smaller). Default validation (model selection: each stage
+keeps its weights with the lowest validation loss, never trained on): the NGSIM val split.
 
 retrain the shipped model (about an hour on 2 CPU cores):
   {SUMO_COMMAND}
+  {SUMO_REFINERS_COMMAND}
   sparseworld train --config small --out checkpoints/small.safetensors
 """
 
@@ -72,6 +79,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="model size (runtime/config.py; default small)")
     g.add_argument("--data", nargs="+", default=None, metavar="SRC",
                    help="training scenes: folders or *.pkl files, each optionally SRC@offsets (default: see below)")
+    g.add_argument("--refiner-data", nargs="+", default=None, metavar="SRC",
+                   help="stage 3's training scenes, in the same form (default: see below with the default "
+                        "--data; the --data scenes when --data is given)")
     g.add_argument("--val", nargs="*", default=None, metavar="SRC",
                    help="validation scenes for model selection (default: the NGSIM val split; none: --val)")
     g.add_argument("--cache", type=Path, default=Path(schedule.CACHE),
@@ -166,13 +176,17 @@ def run(args: argparse.Namespace) -> int:
         trainer = Trainer.resume(args.resume, out, threads=threads, progress=not args.no_progress, d=d)
     else:
         data = args.data or default_data()
-        sumo = str(SUMO_TRAIN)
-        if args.data is None and not SUMO_TRAIN.is_dir():
-            raise SystemExit(f"sparseworld train: the default data includes SUMO scenes in {sumo}; make them "
-                             f"first: {SUMO_COMMAND} (or pass --data)")
+        refiner_data = args.refiner_data or (default_data(SUMO_REFINERS) if args.data is None else [])
+        needed = [(SUMO_TRAIN, SUMO_COMMAND, "--data")] if args.data is None else []
+        if args.refiner_data is None and args.data is None and 3 in args.stages:
+            needed.append((SUMO_REFINERS, SUMO_REFINERS_COMMAND, "--refiner-data"))
+        for folder, command, option in needed:
+            if not folder.is_dir():
+                raise SystemExit(f"sparseworld train: the default {option} includes SUMO scenes in {folder}; make "
+                                 f"them first: {command} (or pass {option})")
         val = [str(shipped_scenes() / "ngsim" / "val")] if args.val is None else args.val
-        tc = TrainConfig(config=args.config, data=tuple(data), val=tuple(val), stages=tuple(args.stages),
-                         steps=tuple(args.steps), batch=_per_stage(args.batch, "--batch"),
+        tc = TrainConfig(config=args.config, data=tuple(data), refiner_data=tuple(refiner_data), val=tuple(val),
+                         stages=tuple(args.stages), steps=tuple(args.steps), batch=_per_stage(args.batch, "--batch"),
                          lr=_per_stage(args.lr, "--lr"), weight_decay=args.weight_decay, warmup=args.warmup,
                          clip=args.clip, seed=args.seed, oracle_offsets=tuple(args.oracle_offsets), theta=args.theta,
                          val_every=args.val_every, log_every=args.log_every, save_every=args.save_every,

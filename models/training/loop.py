@@ -11,7 +11,10 @@ Stages (each with its own AdamW, warm-up and cosine decay, gradient clipping):
    the forecast losses at every step, plus the FMP's plan and motion against the recorded
    futures seen from its predicted ego frame.
 3. **refiners** (``motion_refiner`` + ``planning_refiner``), the world model frozen: the
-   motion loss, the planning loss and the Safety-Critical Loss on the selected plan.
+   motion loss, the planning loss and the Safety-Critical Loss on the selected plan. They
+   may train on their own scenes (``TrainConfig.refiner_data``): a refiner learns to correct
+   the baseline head's errors, and on the scenes that head was trained on those errors are
+   smaller than on new ones (stacking on held-out data).
 
 **History.** Training streams scenes the way inference does (Sparse4D/SparseDrive's
 streaming training): every batch row is a *stream* that walks one sequence keyframe by
@@ -77,6 +80,7 @@ class TrainConfig:
 
     config: str = "small"
     data: tuple[str, ...] = ()  # folders or files, each optionally suffixed @offsets (e.g. out/sumo@0,2)
+    refiner_data: tuple[str, ...] = ()  # stage 3's training scenes, in the same form (empty: ``data``)
     val: tuple[str, ...] = ()  # validation scenes (model selection); never trained on
     stages: tuple[int, ...] = (1, 2, 3)
     steps: tuple[int, int, int] = schedule.STEPS
@@ -104,6 +108,7 @@ class TrainConfig:
         d["weights"] = L.LossWeights(**d["weights"])
         for k in ("data", "val", "stages", "steps", "batch", "lr", "oracle_offsets"):
             d[k] = tuple(d[k])
+        d["refiner_data"] = tuple(d.get("refiner_data", ()))  # absent in records before it existed
         d["freeze"] = tuple(d.get("freeze", ()))  # absent in records before it existed
         return cls(**d)
 
@@ -556,9 +561,11 @@ class Trainer:
             raise SparseWorldError(f"--freeze {unknown[0]}: no parameter starts with it (e.g. {names[0]})")
         self.store = SequenceStore(tc.cache, self.cfg, DataConfig(oracle_offsets=tc.oracle_offsets))
         self.keys = parse_sources(tc.data, self.cfg, tc.oracle_offsets)
+        self.refiner_keys = (parse_sources(tc.refiner_data, self.cfg, tc.oracle_offsets) if tc.refiner_data
+                             else self.keys)
         self.val_keys = parse_sources(tuple(f"{v}@0" if "@" not in v else v for v in tc.val), self.cfg,
                                       tc.oracle_offsets) if tc.val else []
-        overlap = {k.file for k in self.keys} & {k.file for k in self.val_keys}
+        overlap = {k.file for k in self.keys + self.refiner_keys} & {k.file for k in self.val_keys}
         if overlap:
             raise SparseWorldError(f"validation scenes are also training scenes: {sorted(overlap)[:3]}")
         self.history: list[dict] = []  # logged loss means
@@ -595,7 +602,8 @@ class Trainer:
         self.model = self.objective
         if self.d.world > 1:
             self.model = nn.parallel.DistributedDataParallel(self.objective, find_unused_parameters=True)
-        self.streams = Streams(self.store, self.keys, self.cfg, self.tc.batch[i], self.tc.seed * 1000 + stage, self.d)
+        keys = self.refiner_keys if stage == 3 else self.keys
+        self.streams = Streams(self.store, keys, self.cfg, self.tc.batch[i], self.tc.seed * 1000 + stage, self.d)
         self.best = None
 
     def fit_anchors(self) -> None:
@@ -756,7 +764,8 @@ class Trainer:
     def info(self) -> dict:
         return {"train_config": json.loads(self.tc.to_json()), "stages_done": list(self.tc.stages[:self.stage_index]),
                 "wall_seconds": round(self.elapsed, 1), "processes": self.d.world, "loss_history": self.history,
-                "val_history": self.val_history, "sequences": len(self.keys), **self.info_extra}
+                "val_history": self.val_history, "sequences": len(self.keys),
+                "refiner_sequences": len(self.refiner_keys), **self.info_extra}
 
     def save_checkpoint(self, path: str | Path | None = None) -> None:
         path = Path(path or self.out)
