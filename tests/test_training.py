@@ -251,6 +251,12 @@ def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path
     with pytest.raises(SystemExit, match="--refiner-data includes SUMO scenes in out/sumo_stage3; make them "
                                          "first: sparseworld data sumo --out out/sumo_stage3 --scenes 60 --seed 2"):
         main(["train", "--config", "tiny", "--no-progress"])
+    # without stage 3 the refiners' scenes are not needed
+    shutil.copy(NGSIM_SCENE, tmp_path / "out" / "sumo_train")
+    init = Path(__file__).resolve().parents[1] / "checkpoints" / "small.safetensors"
+    assert main(["train", "--init", str(init), "--stages", "2", "--steps", "0", "0", "0", "--val", "--no-progress",
+                 "--out", str(tmp_path / "m.safetensors")]) == 0
+    assert load_checkpoint(tmp_path / "m.safetensors")[2]["train_config"]["refiner_data"] == []
 
 
 def test_training_state_refuses_a_model_checkpoint(cache, tmp_path):

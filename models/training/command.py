@@ -176,9 +176,10 @@ def run(args: argparse.Namespace) -> int:
         trainer = Trainer.resume(args.resume, out, threads=threads, progress=not args.no_progress, d=d)
     else:
         data = args.data or default_data()
-        refiner_data = args.refiner_data or (default_data(SUMO_REFINERS) if args.data is None else [])
+        default_refiners = args.refiner_data is None and args.data is None and 3 in args.stages
+        refiner_data = args.refiner_data or (default_data(SUMO_REFINERS) if default_refiners else [])
         needed = [(SUMO_TRAIN, SUMO_COMMAND, "--data")] if args.data is None else []
-        if args.refiner_data is None and args.data is None and 3 in args.stages:
+        if default_refiners:
             needed.append((SUMO_REFINERS, SUMO_REFINERS_COMMAND, "--refiner-data"))
         for folder, command, option in needed:
             if not folder.is_dir():
