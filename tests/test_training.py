@@ -246,6 +246,7 @@ def test_the_refiners_train_on_their_own_scenes(cache, tmp_path):
 
 def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path, monkeypatch, capsys):
     from sparseworld.cli import main
+    from sparseworld.paths import shipped_checkpoint
     monkeypatch.chdir(tmp_path)
     (tmp_path / "out" / "sumo_train").mkdir(parents=True)
     with pytest.raises(SystemExit, match="--refiner-data includes SUMO scenes in out/sumo_stage3; make them "
@@ -253,8 +254,7 @@ def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path
         main(["train", "--config", "tiny", "--no-progress"])
     # without stage 3 the refiners' scenes are not needed
     shutil.copy(NGSIM_SCENE, tmp_path / "out" / "sumo_train")
-    init = Path(__file__).resolve().parents[1] / "checkpoints" / "small.safetensors"
-    assert main(["train", "--init", str(init), "--stages", "2", "--steps", "0", "0", "0", "--val", "--no-progress",
+    assert main(["train", "--init", str(shipped_checkpoint()), "--stages", "2", "--steps", "0", "0", "0", "--val", "--no-progress",
                  "--out", str(tmp_path / "m.safetensors")]) == 0
     assert load_checkpoint(tmp_path / "m.safetensors")[2]["train_config"]["refiner_data"] == []
 

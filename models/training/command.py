@@ -15,10 +15,16 @@ from . import schedule
 # the other five stay out of training for evaluation).
 NUSCENES_TRAIN = ("scene-0061", "scene-0103", "scene-0655", "scene-0796", "scene-1077")
 SUMO_TRAIN = Path("out/sumo_train")
-SUMO_COMMAND = "sparseworld data sumo --out out/sumo_train --scenes 60 --seed 1"
 # the refiners' SUMO scenes: another seed, so scenes the baseline head never saw
 SUMO_REFINERS = Path("out/sumo_stage3")
-SUMO_REFINERS_COMMAND = "sparseworld data sumo --out out/sumo_stage3 --scenes 60 --seed 2"
+
+
+def _sumo_command(folder: Path, seed: int) -> str:
+    return f"sparseworld data sumo --out {folder} --scenes 60 --seed {seed}"
+
+
+SUMO_COMMAND = _sumo_command(SUMO_TRAIN, seed=1)
+SUMO_REFINERS_COMMAND = _sumo_command(SUMO_REFINERS, seed=2)
 
 
 def default_data(sumo: Path = SUMO_TRAIN) -> list[str]:
