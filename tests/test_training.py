@@ -244,6 +244,13 @@ def test_the_refiners_train_on_their_own_scenes(cache, tmp_path):
                 tmp_path / "v.safetensors", threads=1, progress=False)
 
 
+def test_the_default_refiner_scenes_leave_out_the_baseline_heads_sumo_and_nuscenes_scenes():
+    from sparseworld.models.training.command import default_data, default_refiner_data
+    base, refiners = default_data(), default_refiner_data()
+    # the second SUMO set and the one real source the two share, the NGSIM train split
+    assert refiners == ["out/sumo_stage3@0,2", base[1]] and base[1].endswith("ngsim/train")
+
+
 def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path, monkeypatch, capsys):
     from sparseworld.cli import main
     from sparseworld.paths import shipped_checkpoint

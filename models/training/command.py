@@ -27,11 +27,18 @@ SUMO_COMMAND = _sumo_command(SUMO_TRAIN, seed=1)
 SUMO_REFINERS_COMMAND = _sumo_command(SUMO_REFINERS, seed=2)
 
 
-def default_data(sumo: Path = SUMO_TRAIN) -> list[str]:
-    """The shipped model's training scenes, with the SUMO scenes of ``sumo``."""
+def default_data() -> list[str]:
+    """The shipped model's training scenes (stages 1 and 2)."""
     root = shipped_scenes()
-    return ([f"{sumo}@0,2"] + [str(root / "ngsim" / "train")]
+    return ([f"{SUMO_TRAIN}@0,2", str(root / "ngsim" / "train")]
             + [str(root / "nuscenes-mini" / f"sd_nuscenes_{s}.pkl") for s in NUSCENES_TRAIN])
+
+
+def default_refiner_data() -> list[str]:
+    """The shipped model's stage-3 scenes: the second SUMO set and the NGSIM train split, no
+    nuScenes scene (the baseline head trained on those; refiners trained where its errors are
+    small did worse on new scenes)."""
+    return [f"{SUMO_REFINERS}@0,2", str(shipped_scenes() / "ngsim" / "train")]
 
 
 _DESCRIPTION = """\
@@ -65,10 +72,11 @@ camera-like perception stand-in with a seed that varies with the offset.
 default data: {SUMO_TRAIN}@0,2 (make it with: {SUMO_COMMAND}),
 the NGSIM train split and the nuScenes-mini scenes {', '.join(NUSCENES_TRAIN[:3])},
 {', '.join(NUSCENES_TRAIN[3:])} (the other five are held out). Default refiner data (stage
-3): the same with the SUMO scenes of {SUMO_REFINERS} instead, made with another seed, so
-that the refiners learn to correct the baseline head's errors on scenes it never saw (on
-its own training scenes they are smaller). Default validation (model selection: each stage
-keeps its weights with the lowest validation loss, never trained on): the NGSIM val split.
+3): the SUMO scenes of {SUMO_REFINERS}@0,2, made with another seed, and the NGSIM train
+split, without the nuScenes scenes: the refiners learn to correct the baseline head's
+errors, and on scenes it trained on those are smaller than on new ones. Default validation
+(model selection: each stage keeps its weights with the lowest validation loss, never
+trained on): the NGSIM val split.
 
 retrain the shipped model (about an hour on 2 CPU cores):
   {SUMO_COMMAND}
@@ -183,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         data = args.data or default_data()
         default_refiners = args.refiner_data is None and args.data is None and 3 in args.stages
-        refiner_data = args.refiner_data or (default_data(SUMO_REFINERS) if default_refiners else [])
+        refiner_data = args.refiner_data or (default_refiner_data() if default_refiners else [])
         needed = [(SUMO_TRAIN, SUMO_COMMAND, "--data")] if args.data is None else []
         if default_refiners:
             needed.append((SUMO_REFINERS, SUMO_REFINERS_COMMAND, "--refiner-data"))
