@@ -261,8 +261,8 @@ def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path
         main(["train", "--config", "tiny", "--no-progress"])
     # without stage 3 the refiners' scenes are not needed
     shutil.copy(NGSIM_SCENE, tmp_path / "out" / "sumo_train")
-    assert main(["train", "--init", str(shipped_checkpoint()), "--stages", "2", "--steps", "0", "0", "0", "--val", "--no-progress",
-                 "--out", str(tmp_path / "m.safetensors")]) == 0
+    assert main(["train", "--init", str(shipped_checkpoint()), "--stages", "2", "--steps", "0", "0", "0", "--val",
+                 "--no-progress", "--out", str(tmp_path / "m.safetensors")]) == 0
     assert load_checkpoint(tmp_path / "m.safetensors")[2]["train_config"]["refiner_data"] == []
 
 

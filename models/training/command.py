@@ -27,18 +27,22 @@ SUMO_COMMAND = _sumo_command(SUMO_TRAIN, seed=1)
 SUMO_REFINERS_COMMAND = _sumo_command(SUMO_REFINERS, seed=2)
 
 
+def _sumo_and_ngsim(sumo: Path) -> list[str]:
+    """The SUMO scenes of ``sumo`` (keyframe offsets 0 and 2) and the NGSIM train split."""
+    return [f"{sumo}@0,2", str(shipped_scenes() / "ngsim" / "train")]
+
+
 def default_data() -> list[str]:
     """The shipped model's training scenes (stages 1 and 2)."""
-    root = shipped_scenes()
-    return ([f"{SUMO_TRAIN}@0,2", str(root / "ngsim" / "train")]
-            + [str(root / "nuscenes-mini" / f"sd_nuscenes_{s}.pkl") for s in NUSCENES_TRAIN])
+    nuscenes = shipped_scenes() / "nuscenes-mini"
+    return _sumo_and_ngsim(SUMO_TRAIN) + [str(nuscenes / f"sd_nuscenes_{s}.pkl") for s in NUSCENES_TRAIN]
 
 
 def default_refiner_data() -> list[str]:
     """The shipped model's stage-3 scenes: the second SUMO set and the NGSIM train split, no
     nuScenes scene (the baseline head trained on those; refiners trained where its errors are
     small did worse on new scenes)."""
-    return [f"{SUMO_REFINERS}@0,2", str(shipped_scenes() / "ngsim" / "train")]
+    return _sumo_and_ngsim(SUMO_REFINERS)
 
 
 _DESCRIPTION = """\
