@@ -49,6 +49,10 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", type=Path, required=True, help="output folder (created)")
     s.add_argument("--scenes", type=int, default=20, help="number of scenes (default 20)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.add_argument("--lingering-pedestrians", type=float, default=0.0, metavar="SHARE",
+                   help="share of pedestrians that stroll (0.15-0.6x walking speed) and stand still for "
+                        "10-60 s on the way, as real pedestrians do and SUMO's walkers do not (default 0: "
+                        "none; the files of a seed are then as before the option existed)")
     s.set_defaults(func=_cmd_data_sumo)
 
     v = dsub.add_parser("show", help="draw one frame of a scene as a bird's-eye-view PNG",
@@ -75,8 +79,12 @@ def _cmd_data_sumo(args: argparse.Namespace) -> int:
     from sparseworld.sumo import generate_scenes
     if args.scenes < 1:
         raise SystemExit("sparseworld data sumo: --scenes must be at least 1")
+    if not 0.0 <= args.lingering_pedestrians <= 1.0:
+        raise SystemExit(f"sparseworld data sumo: --lingering-pedestrians must be between 0 and 1, "
+                         f"got {args.lingering_pedestrians}")
     with tqdm(total=args.scenes, desc="sumo scenes", unit="scene") as bar:
-        files = generate_scenes(args.out, args.scenes, args.seed, progress=bar.update)
+        files = generate_scenes(args.out, args.scenes, args.seed, progress=bar.update,
+                                lingering=args.lingering_pedestrians)
     print(f"wrote {len(files)} scenes to {args.out}")
     return 0
 

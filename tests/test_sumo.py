@@ -144,3 +144,40 @@ def test_loads_with_the_runtime_loader(generated):
     for path in generated[1]:
         scene = scenes_mod.load_scene(path)
         assert scene.position.shape[1] == T and scene.valid[scene.sdc_index].all()
+
+
+def _pedestrian_speeds(scene) -> list[np.ndarray]:
+    return [np.linalg.norm(t["state"]["velocity"][t["state"]["valid"] > 0], axis=-1)
+            for t in scene["tracks"].values() if t["type"] == "PEDESTRIAN"]
+
+
+def _standing_10s(speeds: np.ndarray) -> bool:
+    run = 0
+    for still in speeds < 0.05:
+        run = run + 1 if still else 0
+        if run >= 100:  # 10 s at 0.1 s
+            return True
+    return False
+
+
+def test_lingering_pedestrians_stand_then_stroll(scenes, tmp_path):
+    """Every pedestrian lingering: many more stand still for 10 s or stroll well below walking speed
+    than in the same seed's scene without them."""
+    lingering = read_pickle(generate_scenes(tmp_path, 1, seed=0, lingering=1.0)[0])
+    demand = lingering["metadata"]["demand"]
+    assert demand["lingering_share"] == 1.0
+    assert demand["num_lingering_persons"] == demand["num_planned_persons"] > 0
+    assert "num_lingering_persons" not in scenes[0]["metadata"]["demand"]
+
+    def counts(scene):
+        speeds = _pedestrian_speeds(scene)
+        moving = [s[s > 0.05] for s in speeds]
+        return (sum(map(_standing_10s, speeds)),
+                sum(len(m) > 10 and np.median(m) < 0.9 for m in moving))
+    (stand, slow), (stand0, slow0) = counts(lingering), counts(scenes[0])
+    assert stand >= stand0 + 5 and slow >= slow0 + 5, ((stand, slow), (stand0, slow0))
+
+
+def test_lingering_share_out_of_range_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="lingering must be a share between 0 and 1"):
+        generate_scenes(tmp_path, 1, seed=0, lingering=1.5)

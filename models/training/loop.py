@@ -317,7 +317,7 @@ class Objective(nn.Module):
         if self.stage == 1:
             logs["motion_reg"], logs["motion_cls"] = L.motion_loss(base["motion"], base["motion_score"],
                                                                    batch["agent_future"], batch["agent_future_mask"],
-                                                                   agent_ok)
+                                                                   agent_ok, batch["agent_class"], w.motion_pedestrian)
             logs["plan_reg"], logs["plan_cls"] = L.plan_loss(base["plan"], base["plan_score"], batch["command"],
                                                              batch["ego_future"], batch["ego_future_mask"])
             logs["plan_status"] = L.status_loss(base["plan_status"], status_target)
@@ -454,7 +454,8 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
     plan = dict(zip(pr.contract.output_names, pr(*[feeds[k] for k in pr.contract.input_names])))
     agent_ok = batch["agent_mask"] & (batch["track_id"] >= 0)
     logs["motion_reg"], logs["motion_cls"] = L.motion_loss(motion["motion"], motion["motion_score"],
-                                                           batch["agent_future"], batch["agent_future_mask"], agent_ok)
+                                                           batch["agent_future"], batch["agent_future_mask"], agent_ok,
+                                                           batch["agent_class"], w.motion_pedestrian)
     logs["plan_reg"], logs["plan_cls"] = L.plan_loss(plan["plan"], plan["plan_score"], batch["command"],
                                                      batch["ego_future"], batch["ego_future_mask"])
     logs["plan_status"] = L.status_loss(plan["plan_status"], batch["ego_status"][:, list(STATUS_TARGET)])

@@ -26,11 +26,12 @@ import torch
 
 from sparseworld.evaluation.detection import DIST_THRESHOLDS
 from sparseworld.evaluation.mapping import CHAMFER_THRESHOLDS
-from sparseworld.runtime.spec import ANCHOR_COS, ANCHOR_SIN, ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XY
+from sparseworld.runtime.spec import AGENT_CLASSES, ANCHOR_COS, ANCHOR_SIN, ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XY
 
 from ..gia import with_fields
 
 _P_EPS = 1e-6
+PEDESTRIAN = AGENT_CLASSES.index("PEDESTRIAN")
 
 # L1 weights of the 11 anchor fields [x, y, z, log l, log w, log h, sin, cos, vx, vy, vz]
 ANCHOR_WEIGHTS = (1.0, 1.0, 0.2, 0.5, 0.5, 0.2, 0.5, 0.5, 0.5, 0.5, 0.0)
@@ -50,17 +51,20 @@ class LossWeights:
     future_plan_reg: float = 0.5
     future_plan_cls: float = 0.25
     scl: float = 0.3
+    motion_pedestrian: float = 1.0  # weight of a pedestrian's rows in the motion losses (others 1)
 
 
 def _mean(total: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     return total / count.clamp_min(1).to(total.dtype)
 
 
-def winner_take_all(trajs: torch.Tensor, probs: torch.Tensor, target: torch.Tensor, mask: torch.Tensor):
+def winner_take_all(trajs: torch.Tensor, probs: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                    row_weight: torch.Tensor | None = None):
     """L1 of the best mode and cross-entropy towards it.
 
-    ``trajs [..., K, T, 2]``, ``probs [..., K]``, ``target [..., T, 2]``, ``mask [..., T]``.
-    Rows without a valid step are left out. Returns (reg, cls, best [...]).
+    ``trajs [..., K, T, 2]``, ``probs [..., K]``, ``target [..., T, 2]``, ``mask [..., T]``;
+    ``row_weight [...]`` weighs each row in both means (default 1). Rows without a valid step
+    are left out. Returns (reg, cls, best [...]).
     """
     m = mask.to(trajs.dtype)
     steps = m.sum(-1)  # [...]
@@ -69,17 +73,21 @@ def winner_take_all(trajs: torch.Tensor, probs: torch.Tensor, target: torch.Tens
     best = ade.detach().argmin(-1)  # [...]
     pick = best[..., None, None, None].expand(*best.shape, 1, *trajs.shape[-2:])
     best_traj = torch.gather(trajs, -3, pick)[..., 0, :, :]  # [..., T, 2]
-    rows = steps > 0
+    rows = (steps > 0).to(trajs.dtype)
+    if row_weight is not None:
+        m, rows = m * row_weight[..., None], rows * row_weight
     reg = _mean(((best_traj - target).abs().sum(-1) * m).sum(), m.sum())
     p_best = torch.gather(probs, -1, best[..., None])[..., 0]
     cls = _mean((-torch.log(p_best.clamp_min(_P_EPS)) * rows).sum(), rows.sum())
     return reg, cls, best
 
 
-def motion_loss(motion, motion_score, future, future_mask, agent_mask):
-    """Agent motion ``[B, A, K, T, 2]`` against the recorded futures ``[B, A, T, 2]`` (masks ``[B, A, T]``)."""
+def motion_loss(motion, motion_score, future, future_mask, agent_mask, agent_class=None, pedestrian: float = 1.0):
+    """Agent motion ``[B, A, K, T, 2]`` against the recorded futures ``[B, A, T, 2]`` (masks ``[B, A, T]``);
+    with ``agent_class [B, A]``, a pedestrian's rows weigh ``pedestrian``."""
     mask = future_mask & agent_mask[..., None]
-    reg, cls, _ = winner_take_all(motion, motion_score, future, mask)
+    weight = None if agent_class is None else torch.where(agent_class == PEDESTRIAN, pedestrian, 1.0).to(motion.dtype)
+    reg, cls, _ = winner_take_all(motion, motion_score, future, mask, weight)
     return reg, cls
 
 

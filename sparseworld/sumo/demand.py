@@ -25,6 +25,11 @@ VTYPES = (
 )
 PED_TYPE = ("ped", "pedestrian", 0.4, 0.6, 1.75, 'speedDev="0.15"')
 _VEHICLE_MIX = (("car", 0.8), ("van", 0.07), ("bike", 0.13))
+# lingering pedestrians (``write_demand(lingering=...)``): they stand still this long (s) where they
+# appear, then stroll to their destination at this share of the walking speed: the standing and
+# slow pedestrians of real streets that SUMO's walkers (waiting to cross or at walking speed) lack
+LINGER_SPEED_FACTOR = (0.15, 0.6)
+LINGER_STOP_S = (10.0, 60.0)
 
 
 @dataclass(frozen=True)
@@ -91,8 +96,15 @@ def _poisson_times(rng: np.random.Generator, rate: float, t0: float, t1: float) 
 
 
 def write_demand(net: Net, ego: EgoRoute, rng: np.random.Generator, path: Path, ego_depart: float,
-                 t_end: float) -> dict:
-    """Write a SUMO route file; returns the demand parameters (densities, counts) for the metadata."""
+                 t_end: float, lingering: float = 0.0, linger_rng: np.random.Generator | None = None) -> dict:
+    """Write a SUMO route file; returns the demand parameters (densities, counts) for the metadata.
+
+    ``lingering``: the share of pedestrians that stand still where they appear (``LINGER_STOP_S``),
+    then stroll (``LINGER_SPEED_FACTOR`` times the walking speed), drawn from ``linger_rng`` so that
+    without them (0, the default) the file is the same as before the option existed.
+    """
+    if lingering and linger_rng is None:
+        raise ValueError("lingering pedestrians need linger_rng")
     dead = _dead_ends(net)
     road = [e for e in net.normal_edges() if e.road_lanes]
     walk = [e for e in net.normal_edges() if len(e.road_lanes) < len(e.lanes)]
@@ -105,6 +117,7 @@ def write_demand(net: Net, ego: EgoRoute, rng: np.random.Generator, path: Path, 
     mix_ids, mix_p = zip(*_VEHICLE_MIX)
     entries: list[tuple[float, str]] = []  # (depart, xml), sorted by depart before writing
     vehicle_ids, person_ids = count(), count()
+    linger_ids = count()
 
     def trip(t: float, frm: Edge, pos: str) -> None:
         to = sinks[int(rng.integers(len(sinks)))]
@@ -115,9 +128,19 @@ def write_demand(net: Net, ego: EgoRoute, rng: np.random.Generator, path: Path, 
                            f'to="{to.id}" departLane="best" departPos="{pos}" departSpeed="max"/>\n'))
 
     def person(t: float, frm: Edge, to: Edge, pos: str) -> None:
-        if to.id != frm.id:
-            entries.append((t, f'    <person id="p{next(person_ids)}" type="ped" depart="{t:.1f}" departPos="{pos}">'
-                               f'<walk from="{frm.id}" to="{to.id}" arrivalPos="random"/></person>\n'))
+        if to.id == frm.id:
+            return
+        attrs, plan = "", f'<walk from="{frm.id}" to="{to.id}" arrivalPos="random"/>'
+        if lingering and linger_rng.random() < lingering:  # stands where it appears, then strolls on
+            next(linger_ids)
+            attrs = f' speedFactor="{linger_rng.uniform(*LINGER_SPEED_FACTOR):.2f}"'
+            sidewalk = next(lane for lane in frm.lanes if lane.pedestrian_only)
+            if pos == "random":
+                pos = f"{frm.length * linger_rng.uniform(0.1, 0.9):.1f}"
+            plan = (f'<stop lane="{sidewalk.id}" endPos="{pos}" duration="{linger_rng.uniform(*LINGER_STOP_S):.1f}"/>'
+                    + plan)
+        entries.append((t, f'    <person id="p{next(person_ids)}" type="ped"{attrs} depart="{t:.1f}" '
+                           f'departPos="{pos}">{plan}</person>\n'))
 
     inner = [e for e in road if e.to_node not in dead]  # no U-turns: a vehicle on a sink edge cannot go elsewhere
     for _ in range(round(veh_density * lane_km)):
@@ -144,4 +167,5 @@ def write_demand(net: Net, ego: EgoRoute, rng: np.random.Generator, path: Path, 
     body = "".join(xml for _, xml in sorted(entries, key=lambda e: e[0]))  # stable: ties keep their order
     path.write_text(f"<routes>\n{types}{body}</routes>\n")
     return {"vehicle_density_per_lane_km": round(veh_density, 2), "pedestrian_density_per_km": round(ped_density, 2),
-            "num_planned_trips": next(vehicle_ids), "num_planned_persons": next(person_ids)}
+            "num_planned_trips": next(vehicle_ids), "num_planned_persons": next(person_ids),
+            **({"lingering_share": lingering, "num_lingering_persons": next(linger_ids)} if lingering else {})}

@@ -23,8 +23,9 @@ MAX_EGO_STEPS = 1000  # give up on an attempt if the ego is not through its junc
 MAX_ATTEMPTS = 6
 
 
-def make_scene(seed: int, index: int, workdir: Path) -> dict:
-    """Scene `index` of run `seed`: its own network, traffic and ego maneuver, all derived from both."""
+def make_scene(seed: int, index: int, workdir: Path, lingering: float = 0.0) -> dict:
+    """Scene `index` of run `seed`: its own network, traffic and ego maneuver, all derived from both;
+    `lingering`: the share of pedestrians that stroll and stop (``demand.write_demand``)."""
     scene_seed = seed * 1000 + index
     maneuver = MANEUVERS[(seed + index) % len(MANEUVERS)]
     net_file, route_file = workdir / "scene.net.xml", workdir / "scene.rou.xml"
@@ -34,7 +35,8 @@ def make_scene(seed: int, index: int, workdir: Path) -> dict:
         build_network(params, net_file)
         net = read_net(net_file)
         ego = choose_ego_route(net, maneuver, rng)
-        demand = write_demand(net, ego, rng, route_file, EGO_DEPART, EGO_DEPART + MAX_EGO_STEPS * STEP)
+        demand = write_demand(net, ego, rng, route_file, EGO_DEPART, EGO_DEPART + MAX_EGO_STEPS * STEP,
+                              lingering, np.random.default_rng([scene_seed, attempt, 1]))
         sumo_seed = int(rng.integers(2**31 - 1))
         recording = simulate(net_file, route_file, sumo_seed, ego, SCENE_STEPS, EGO_WARMUP,
                              int(EGO_DEPART / STEP) + MAX_EGO_STEPS)
@@ -60,16 +62,19 @@ def make_scene(seed: int, index: int, workdir: Path) -> dict:
 
 
 def generate_scenes(out_dir: str | Path, n_scenes: int, seed: int,
-                    progress: Callable[[int], None] | None = None) -> list[Path]:
-    """Write `n_scenes` scenes `sd_sumo_<scenario_id>.pkl` and a `manifest.json` to `out_dir`; same seed, same bytes."""
+                    progress: Callable[[int], None] | None = None, lingering: float = 0.0) -> list[Path]:
+    """Write `n_scenes` scenes `sd_sumo_<scenario_id>.pkl` and a `manifest.json` to `out_dir`; same seed, same bytes.
+    `lingering`: the share of pedestrians that stroll and stop on the way (0 to 1; default none)."""
     if seed < 0:
         raise ValueError("seed must be >= 0")
+    if not 0.0 <= lingering <= 1.0:
+        raise ValueError(f"lingering must be a share between 0 and 1, got {lingering}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths, manifest = [], []
     with tempfile.TemporaryDirectory(prefix="sparseworld_sumo_") as tmp:
         for index in range(n_scenes):
-            scene = make_scene(seed, index, Path(tmp))
+            scene = make_scene(seed, index, Path(tmp), lingering)
             path = out / f"sd_sumo_{scene['id']}.pkl"
             with open(path, "wb") as f:
                 pickle.dump(scene, f, protocol=4)
