@@ -50,9 +50,10 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--scenes", type=int, default=20, help="number of scenes (default 20)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     s.add_argument("--lingering-pedestrians", type=float, default=0.0, metavar="SHARE",
-                   help="share of pedestrians that stroll (0.15-0.6x walking speed) and stand still for "
-                        "10-60 s on the way, as real pedestrians do and SUMO's walkers do not (default 0: "
-                        "none; the files of a seed are then as before the option existed)")
+                   help="share of the background pedestrians that stand still for 10-60 s where they "
+                        "appear, then stroll at 0.15-0.6x walking speed, as real pedestrians do and "
+                        "SUMO's walkers do not (default 0: none, and a seed's files are as before the "
+                        "option existed; otherwise the scenario ids end in _linger<percent>)")
     s.set_defaults(func=_cmd_data_sumo)
 
     v = dsub.add_parser("show", help="draw one frame of a scene as a bird's-eye-view PNG",

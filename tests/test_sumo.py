@@ -161,12 +161,13 @@ def _standing_10s(speeds: np.ndarray) -> bool:
 
 
 def test_lingering_pedestrians_stand_then_stroll(scenes, tmp_path):
-    """Every pedestrian lingering: many more stand still for 10 s or stroll well below walking speed
-    than in the same seed's scene without them."""
+    """Every background pedestrian lingering: many more stand still for 10 s, and many more
+    stroll well below walking speed, than in the same seed's scene without them."""
     lingering = read_pickle(generate_scenes(tmp_path, 1, seed=0, lingering=1.0)[0])
     demand = lingering["metadata"]["demand"]
     assert demand["lingering_share"] == 1.0
-    assert demand["num_lingering_persons"] == demand["num_planned_persons"] > 0
+    assert 0 < demand["num_lingering_persons"] < demand["num_planned_persons"]  # not the ego junction's crossers
+    assert lingering["id"] == scenes[0]["id"] + "_linger100"
     assert "num_lingering_persons" not in scenes[0]["metadata"]["demand"]
 
     def counts(scene):

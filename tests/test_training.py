@@ -41,20 +41,25 @@ def test_winner_take_all_picks_the_closest_mode():
     assert cls.item() == pytest.approx(-math.log(0.75))
 
 
-
 def test_motion_loss_weighs_pedestrian_rows_by_their_weight():
     future = torch.zeros(1, 2, 3, 2)  # [B, A=2, T=3, 2]: agent 0 a car, agent 1 a pedestrian
-    motion = torch.zeros(1, 2, 1, 3, 2)  # one mode each
-    motion[0, 0, ..., 0] = 1.0  # the car off by 1 m at every step, the pedestrian by 4 m
-    motion[0, 1, ..., 0] = 4.0
-    score = torch.ones(1, 2, 1)
+    motion = torch.zeros(1, 2, 2, 3, 2)  # two modes each; mode 0 is the better one for both
+    motion[0, 0, :, :, 0] = torch.tensor([1.0, 3.0])[:, None]  # the car off by 1 m at every step
+    motion[0, 1, :, :, 0] = torch.tensor([4.0, 6.0])[:, None]  # the pedestrian by 4 m
+    score = torch.tensor([[[0.5, 0.5], [0.25, 0.75]]])
     fmask, amask = torch.ones(1, 2, 3, dtype=torch.bool), torch.ones(1, 2, dtype=torch.bool)
     cls = torch.tensor([[0, L.PEDESTRIAN]])
-    unweighted = L.motion_loss(motion, score, future, fmask, amask)[0]
-    assert unweighted.item() == pytest.approx(2.5)
-    assert L.motion_loss(motion, score, future, fmask, amask, cls, 1.0)[0].item() == unweighted.item()
-    assert L.motion_loss(motion, score, future, fmask, amask, cls, 0.0)[0].item() == pytest.approx(1.0)
-    assert L.motion_loss(motion, score, future, fmask, amask, cls, 3.0)[0].item() == pytest.approx(13.0 / 4.0)
+    reg, ce = L.motion_loss(motion, score, future, fmask, amask)
+    assert (reg.item(), ce.item()) == (pytest.approx(2.5), pytest.approx((math.log(2) + math.log(4)) / 2))
+    assert L.motion_loss(motion, score, future, fmask, amask, cls, 1.0) == (reg, ce)
+    reg0, ce0 = L.motion_loss(motion, score, future, fmask, amask, cls, 0.0)
+    assert (reg0.item(), ce0.item()) == (pytest.approx(1.0), pytest.approx(math.log(2)))
+    reg3, ce3 = L.motion_loss(motion, score, future, fmask, amask, cls, 3.0)
+    assert (reg3.item(), ce3.item()) == (pytest.approx(13.0 / 4.0), pytest.approx((math.log(2) + 3 * math.log(4)) / 4))
+    # a weighted count below 1 still averages: one pedestrian row at 0.25
+    only_ped = torch.tensor([[False, True]])
+    assert L.motion_loss(motion, score, future, fmask, only_ped, cls, 0.25)[0].item() == pytest.approx(4.0)
+
 
 def test_plan_loss_uses_the_modes_of_the_ground_truth_command_only():
     p = 2

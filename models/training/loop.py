@@ -423,7 +423,8 @@ def world_losses(steps: list[dict], batch: dict, cfg: ModelConfig, w: L.LossWeig
         fmask = torch.zeros_like(batch["agent_future_mask"])
         fut[:, :, :t_all - shift] = L.local_points(batch["agent_future"][:, :, shift:], s["pose"])
         fmask[:, :, :t_all - shift] = batch["agent_future_mask"][:, :, shift:]
-        reg, _ = L.motion_loss(s["motion"], s["motion_score"], fut, fmask, batch["agent_mask"])
+        reg, _ = L.motion_loss(s["motion"], s["motion_score"], fut, fmask, batch["agent_mask"], batch["agent_class"],
+                               w.motion_pedestrian)
         sums["fmp_motion_reg"] = sums["fmp_motion_reg"] + reg
     f = len(steps)
     for k, v in sums.items():

@@ -55,7 +55,8 @@ class LossWeights:
 
 
 def _mean(total: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
-    return total / count.clamp_min(1).to(total.dtype)
+    """``total / count``, 0 where nothing counts (a weighted count may be below 1)."""
+    return total / torch.where(count > 0, count, 1).to(total.dtype)
 
 
 def winner_take_all(trajs: torch.Tensor, probs: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,

@@ -99,8 +99,9 @@ def write_demand(net: Net, ego: EgoRoute, rng: np.random.Generator, path: Path, 
                  t_end: float, lingering: float = 0.0, linger_rng: np.random.Generator | None = None) -> dict:
     """Write a SUMO route file; returns the demand parameters (densities, counts) for the metadata.
 
-    ``lingering``: the share of pedestrians that stand still where they appear (``LINGER_STOP_S``),
-    then stroll (``LINGER_SPEED_FACTOR`` times the walking speed), drawn from ``linger_rng`` so that
+    ``lingering``: the share of the background pedestrians (not those sent across the ego's
+    junction) that stand still where they appear (``LINGER_STOP_S``; a random start at 10-90%
+    of the edge), then stroll (``LINGER_SPEED_FACTOR`` times the walking speed), drawn from ``linger_rng`` so that
     without them (0, the default) the file is the same as before the option existed.
     """
     if lingering and linger_rng is None:
@@ -127,11 +128,11 @@ def write_demand(net: Net, ego: EgoRoute, rng: np.random.Generator, path: Path, 
         entries.append((t, f'    <trip id="v{next(vehicle_ids)}" type="{vtype}" depart="{t:.1f}" from="{frm.id}" '
                            f'to="{to.id}" departLane="best" departPos="{pos}" departSpeed="max"/>\n'))
 
-    def person(t: float, frm: Edge, to: Edge, pos: str) -> None:
+    def person(t: float, frm: Edge, to: Edge, pos: str, may_linger: bool = False) -> None:
         if to.id == frm.id:
             return
         attrs, plan = "", f'<walk from="{frm.id}" to="{to.id}" arrivalPos="random"/>'
-        if lingering and linger_rng.random() < lingering:  # stands where it appears, then strolls on
+        if may_linger and lingering and linger_rng.random() < lingering:  # stands where it appears, then strolls
             next(linger_ids)
             attrs = f' speedFactor="{linger_rng.uniform(*LINGER_SPEED_FACTOR):.2f}"'
             sidewalk = next(lane for lane in frm.lanes if lane.pedestrian_only)
@@ -151,7 +152,7 @@ def write_demand(net: Net, ego: EgoRoute, rng: np.random.Generator, path: Path, 
     n_walkers = round(ped_density * walk_km)
     for t in np.r_[np.zeros(n_walkers), _poisson_times(rng, n_walkers / 90.0, 0.0, t_end)]:
         a, b = rng.integers(len(walk), size=2)
-        person(float(t), walk[a], walk[b], "random")
+        person(float(t), walk[a], walk[b], "random", may_linger=True)
     # pedestrians that cross at the ego's intersection while it gets there
     into = [e for e in walk if e.to_node == ego.junction]
     out = [e for e in walk if e.from_node == ego.junction]

@@ -25,7 +25,7 @@ MAX_ATTEMPTS = 6
 
 def make_scene(seed: int, index: int, workdir: Path, lingering: float = 0.0) -> dict:
     """Scene `index` of run `seed`: its own network, traffic and ego maneuver, all derived from both;
-    `lingering`: the share of pedestrians that stroll and stop (``demand.write_demand``)."""
+    `lingering`: the share of background pedestrians that stand, then stroll (``demand.write_demand``)."""
     scene_seed = seed * 1000 + index
     maneuver = MANEUVERS[(seed + index) % len(MANEUVERS)]
     net_file, route_file = workdir / "scene.net.xml", workdir / "scene.rou.xml"
@@ -45,7 +45,7 @@ def make_scene(seed: int, index: int, workdir: Path, lingering: float = 0.0) -> 
             break
     else:
         raise RuntimeError(f"scene {index} of seed {seed}: the ego did not get through a junction")
-    scenario_id = f"seed{seed}_{index:04d}"
+    scenario_id = f"seed{seed}_{index:04d}" + (f"_linger{round(100 * lingering)}" if lingering else "")
     metadata = {
         "dataset": "sumo", "scenario_id": scenario_id, "id": scenario_id, "sdc_id": EGO_ID, "sdc_is_proxy": False,
         "ts": convert.timestamps(SCENE_STEPS), "sample_rate": STEP, "coordinate": "right-handed",
@@ -64,7 +64,8 @@ def make_scene(seed: int, index: int, workdir: Path, lingering: float = 0.0) -> 
 def generate_scenes(out_dir: str | Path, n_scenes: int, seed: int,
                     progress: Callable[[int], None] | None = None, lingering: float = 0.0) -> list[Path]:
     """Write `n_scenes` scenes `sd_sumo_<scenario_id>.pkl` and a `manifest.json` to `out_dir`; same seed, same bytes.
-    `lingering`: the share of pedestrians that stroll and stop on the way (0 to 1; default none)."""
+    `lingering`: the share of background pedestrians that stand where they appear, then stroll
+    (0 to 1; default none; their scenario ids end in ``_linger<percent>``)."""
     if seed < 0:
         raise ValueError("seed must be >= 0")
     if not 0.0 <= lingering <= 1.0:
