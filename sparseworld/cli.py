@@ -80,12 +80,12 @@ def _cmd_data_sumo(args: argparse.Namespace) -> int:
     from sparseworld.sumo import generate_scenes
     if args.scenes < 1:
         raise SystemExit("sparseworld data sumo: --scenes must be at least 1")
-    if not 0.0 <= args.lingering_pedestrians <= 1.0:
-        raise SystemExit(f"sparseworld data sumo: --lingering-pedestrians must be between 0 and 1, "
-                         f"got {args.lingering_pedestrians}")
-    with tqdm(total=args.scenes, desc="sumo scenes", unit="scene") as bar:
-        files = generate_scenes(args.out, args.scenes, args.seed, progress=bar.update,
-                                lingering=args.lingering_pedestrians)
+    try:
+        with tqdm(total=args.scenes, desc="sumo scenes", unit="scene") as bar:
+            files = generate_scenes(args.out, args.scenes, args.seed, progress=bar.update,
+                                    lingering=args.lingering_pedestrians)
+    except ValueError as exc:  # generate_scenes checks --seed and --lingering-pedestrians
+        raise SystemExit(f"sparseworld data sumo: {exc}") from exc
     print(f"wrote {len(files)} scenes to {args.out}")
     return 0
 

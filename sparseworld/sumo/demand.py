@@ -101,8 +101,8 @@ def write_demand(net: Net, ego: EgoRoute, rng: np.random.Generator, path: Path, 
 
     ``lingering``: the share of the background pedestrians (not those sent across the ego's
     junction) that stand still where they appear (``LINGER_STOP_S``; a random start at 10-90%
-    of the edge), then stroll (``LINGER_SPEED_FACTOR`` times the walking speed), drawn from ``linger_rng`` so that
-    without them (0, the default) the file is the same as before the option existed.
+    of the edge), then stroll (``LINGER_SPEED_FACTOR`` times the walking speed), drawn from
+    ``linger_rng`` so that without them (0, the default) the file is the same as before.
     """
     if lingering and linger_rng is None:
         raise ValueError("lingering pedestrians need linger_rng")
