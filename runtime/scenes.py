@@ -5,8 +5,10 @@ restricted unpickler that reconstructs numpy arrays and plain builtins only. The
 then validated and normalised into a :class:`Scene` of flat float64 arrays. Converters
 differ in small ways; the accepted variations are normalised and recorded in
 ``Scene.notes`` (never silently): polylines as lists of tuples or ``[N, 2]``, sizes as
-``[T]`` or ``[T, 1]``, velocities with zeros at track ends, headings in degrees, and ego
-length/width swapped. Anything else that is malformed raises :class:`SceneError` naming
+``[T]`` or ``[T, 1]``, velocities with zeros at track ends, headings in degrees, ego
+length/width swapped, and MetaDrive's catch-all types that ScenarioNet's Waymo converter
+writes (track ``UNSET``, read as ``OTHER``; map ``UNKNOWN``, an unknown road line or edge,
+read as a boundary as MetaDrive's ``is_road_boundary_line`` does). Anything else that is malformed raises :class:`SceneError` naming
 the scene, the field and the fault.
 """
 from __future__ import annotations
@@ -45,6 +47,9 @@ _BOUNDARY_TYPES = ("ROAD_EDGE_",)
 _CROSSWALK_TYPES = ("CROSSWALK",)
 # Point-like or area features the sparse map does not use (counted, not kept).
 _IGNORED_MAP_TYPES = ("STOP_SIGN", "SPEED_BUMP", "DRIVEWAY")
+# MetaDrive's catch-all types (metadrive.type.MetaDriveType), read as one of ours and counted in the notes
+_TRACK_TYPE_ALIASES = {"UNSET": "OTHER", "TRAFFIC_OBJECT": "OTHER"}
+_MAP_TYPE_ALIASES = {"UNKNOWN": "boundary"}  # MetaDrive's BOUNDARY_UNKNOWN -> a category of ours
 
 _REQUIRED_TOP = ("metadata", "tracks", "map_features")
 _MAX_SPEED = 70.0  # m/s; faster than this at a valid step is a fault
@@ -225,6 +230,7 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
 
     ids = tuple(tracks)
     cols = [_parse_track(tid, tracks[tid], T, ck) for tid in ids]
+    _note_aliases(ck, "tracks", [str(t.get("type")) for t in tracks.values()], _TRACK_TYPE_ALIASES)
     track_class = np.array([c[0] for c in cols], dtype=np.int64)
     position = np.stack([c[1] for c in cols])
     heading = np.stack([c[2] for c in cols])
@@ -314,6 +320,7 @@ def _parse_track(tid: str, track: Any, T: int, ck: _Checker):
     if not isinstance(track, dict) or not isinstance(track.get("state"), dict):
         raise ck.fail(where, "must be a dict with a 'state' dict")
     ttype = str(track.get("type", "OTHER"))
+    ttype = _TRACK_TYPE_ALIASES.get(ttype, ttype)
     if ttype not in AGENT_CLASSES:
         raise ck.fail(f"{where}.type", f"unknown type '{ttype}' (expected one of {', '.join(AGENT_CLASSES)})")
     st = track["state"]
@@ -349,6 +356,13 @@ def _parse_track(tid: str, track: Any, T: int, ck: _Checker):
     for arr in (position, heading, velocity, size):
         arr[~valid] = 0.0
     return AGENT_CLASSES.index(ttype), position, heading, velocity, size, valid
+
+
+def _note_aliases(ck: _Checker, what: str, types: list[str], aliases: dict[str, str]) -> None:
+    """One note per catch-all type read as another: ``3 tracks of type UNSET read as OTHER``."""
+    for alias, meant in aliases.items():
+        if n := types.count(alias):
+            ck.notes.append(f"{n} {what} of type {alias} read as {meant}")
 
 
 def _normalise_headings(heading: np.ndarray, valid: np.ndarray, ck: _Checker) -> np.ndarray:
@@ -388,6 +402,8 @@ def _repair_velocities(position: np.ndarray, velocity: np.ndarray, valid: np.nda
 
 def _category(ftype: str) -> int | None:
     """Index into MAP_FEATURE_CATEGORIES, or None for features the sparse map ignores."""
+    if ftype in _MAP_TYPE_ALIASES:
+        return MAP_FEATURE_CATEGORIES.index(_MAP_TYPE_ALIASES[ftype])
     for cat, prefixes in (("lane", _LANE_TYPES), ("divider", _DIVIDER_TYPES),
                           ("boundary", _BOUNDARY_TYPES), ("ped_crossing", _CROSSWALK_TYPES)):
         if ftype.startswith(prefixes):
@@ -425,6 +441,7 @@ def _parse_map(features: dict, ck: _Checker):
         lines.append(pts[:, :2])
     if as_lists:
         ck.notes.append(f"{as_lists} map polylines stored as lists: converted to arrays")
+    _note_aliases(ck, "map features", [str(f["type"]) for f in features.values()], _MAP_TYPE_ALIASES)
     offsets = np.zeros(len(lines) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in lines])
     points = np.concatenate(lines) if lines else np.zeros((0, 2))

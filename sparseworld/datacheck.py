@@ -29,7 +29,7 @@ class SceneSummary:
     agents_per_frame: float  # mean agents in range per keyframe
     map_per_frame: float  # mean map elements in range per keyframe
     dropped: int  # instances beyond slot capacity over all keyframes
-    notes: int  # normalisations applied on load
+    notes: tuple[str, ...]  # normalisations applied on load (Scene.notes)
 
 
 def summarise(scene: Scene, cfg: FrameConfig = FrameConfig(ground_truth=False)) -> SceneSummary:
@@ -41,7 +41,7 @@ def summarise(scene: Scene, cfg: FrameConfig = FrameConfig(ground_truth=False)) 
         map_features=np.bincount(scene.map_category, minlength=len(MAP_FEATURE_CATEGORIES)),
         agents_per_frame=float(np.mean([f.agents.count for f in frames])) if frames else 0.0,
         map_per_frame=float(np.mean([f.map.count for f in frames])) if frames else 0.0,
-        dropped=sum(f.agents.dropped + f.map.dropped for f in frames), notes=len(scene.notes),
+        dropped=sum(f.agents.dropped + f.map.dropped for f in frames), notes=scene.notes,
     )
 
 
@@ -62,6 +62,10 @@ def check_folders(folders: list[Path], quiet: bool = False) -> int:
             except SparseWorldError as exc:
                 errors.append(str(exc))
         print(_table(folder, summaries, quiet))
+        if not quiet:
+            for r in summaries:
+                for note in r.notes:
+                    print(f"note {r.name}: {note}")
         for e in errors:
             print(f"INVALID {e}")
         print(f"{folder}: {len(summaries)} valid, {len(errors)} invalid scene(s)\n")
@@ -75,7 +79,7 @@ def _table(folder: Path, rows: list[SceneSummary], quiet: bool) -> str:
 
     def cells(r: SceneSummary) -> list:
         return ([r.name, r.duration, r.keyframes] + r.agents.tolist() + r.map_features.tolist()
-                + [r.agents_per_frame, r.map_per_frame, r.dropped, r.notes])
+                + [r.agents_per_frame, r.map_per_frame, r.dropped, len(r.notes)])
 
     n = max(len(rows), 1)
     footer = ([f"{len(rows)} scenes (mean)", sum(r.duration for r in rows) / n, sum(r.keyframes for r in rows) / n]
@@ -83,7 +87,7 @@ def _table(folder: Path, rows: list[SceneSummary], quiet: bool) -> str:
     if rows:
         footer += ((sum(r.map_features for r in rows) / n).round(1).tolist()
                    + [np.mean([r.agents_per_frame for r in rows]), np.mean([r.map_per_frame for r in rows]),
-                      sum(r.dropped for r in rows), sum(r.notes for r in rows)])
+                      sum(r.dropped for r in rows), sum(len(r.notes) for r in rows)])
     title = (f"{folder}  (agents: tracks per class besides the ego; map: features per class; "
              f"/fr: instances in range per 2 Hz keyframe, map classes {'/'.join(MAP_CLASSES)})")
     body = format_table(headers, [] if quiet else [cells(r) for r in rows], footer if rows else None)

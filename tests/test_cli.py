@@ -41,6 +41,14 @@ def test_data_check_exits_non_zero_and_names_the_bad_scene(tmp_path, capsys):
     assert "1 valid, 1 invalid" in out
 
 
+def test_data_check_lists_each_scene_s_notes(tmp_path, capsys):
+    raw = read_pickle(NUSCENES_0061)
+    next(t for k, t in raw["tracks"].items() if k != "ego")["type"] = "UNSET"
+    write_scene(raw, tmp_path / "unset.pkl")
+    assert main(["data", "check", str(tmp_path)]) == 0
+    assert "note scene-0061: 1 tracks of type UNSET read as OTHER" in capsys.readouterr().out
+
+
 def test_data_check_on_a_missing_folder(tmp_path, capsys):
     assert main(["data", "check", str(tmp_path / "nope")]) == 1
     assert "does not exist" in capsys.readouterr().err

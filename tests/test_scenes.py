@@ -10,6 +10,7 @@ import pytest
 from conftest import NUSCENES_0061, shipped_files
 from sparseworld.runtime import SceneError, load_scene
 from sparseworld.runtime.scenes import MAP_FEATURE_CATEGORIES, parse_scene, write_scene
+from sparseworld.runtime.spec import AGENT_CLASSES
 
 
 @pytest.mark.parametrize("path", shipped_files(), ids=lambda p: p.name)
@@ -129,6 +130,19 @@ def test_crosswalk_polygon_becomes_a_closed_outline(raw):
     i = int(np.flatnonzero(scene.map_category == MAP_FEATURE_CATEGORIES.index("ped_crossing"))[0])
     outline = scene.polyline(i)
     assert len(outline) == 5 and np.array_equal(outline[0], outline[-1])
+
+
+def test_metadrive_catch_all_types_are_read_and_noted(raw):
+    # ScenarioNet's Waymo converter writes UNSET agents and UNKNOWN road lines / edges
+    tid = next(k for k in raw["tracks"] if k != "ego")
+    fid, line = next((k, f) for k, f in raw["map_features"].items() if f["type"].startswith("ROAD_LINE_"))
+    raw["tracks"][tid]["type"] = "UNSET"
+    line["type"] = "UNKNOWN"
+    scene = parse_scene(raw)
+    assert AGENT_CLASSES[scene.track_class[scene.track_ids.index(tid)]] == "OTHER"
+    assert MAP_FEATURE_CATEGORIES[scene.map_category[list(raw["map_features"]).index(fid)]] == "boundary"
+    assert "1 tracks of type UNSET read as OTHER" in scene.notes
+    assert "1 map features of type UNKNOWN read as boundary" in scene.notes
 
 
 # --- faults: an error naming the scene, the field and the fault -------------------------
