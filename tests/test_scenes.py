@@ -10,6 +10,7 @@ import pytest
 from conftest import NUSCENES_0061, shipped_files
 from sparseworld.runtime import SceneError, load_scene
 from sparseworld.runtime.scenes import MAP_FEATURE_CATEGORIES, parse_scene, write_scene
+from sparseworld.datacheck import summarise
 from sparseworld.runtime.spec import AGENT_CLASSES
 
 
@@ -143,6 +144,26 @@ def test_metadrive_catch_all_types_are_read_and_noted(raw):
     assert MAP_FEATURE_CATEGORIES[scene.map_category[list(raw["map_features"]).index(fid)]] == "boundary"
     assert "1 tracks of type UNSET read as OTHER" in scene.notes
     assert "1 map features of type UNKNOWN read as boundary" in scene.notes
+
+
+def test_argoverse2_layout_loads_and_builds_frames(raw):
+    # ScenarioNet's Argoverse 2 converter: bool validity, float32 states, the ego named 'AV',
+    # crosswalks as polygons only, no road edges; the same scene must come out
+    ref = parse_scene(raw)
+    raw["tracks"]["AV"] = raw["tracks"].pop("ego")
+    raw["metadata"]["sdc_id"], raw["metadata"]["dataset"] = "AV", "av2"
+    raw["tracks"]["AV"]["metadata"].pop("position_reference", None)
+    for tr in raw["tracks"].values():
+        st = tr["state"]
+        st["valid"] = st["valid"] > 0
+        for k in ("position", "heading", "velocity", "length", "width", "height"):
+            st[k] = st[k].astype(np.float32)
+    scene = parse_scene(raw)
+    assert scene.dataset == "av2" and scene.track_ids[scene.sdc_index] == "AV"
+    order = [scene.track_ids.index("AV" if t == "ego" else t) for t in ref.track_ids]
+    np.testing.assert_array_equal(scene.valid[order], ref.valid)
+    np.testing.assert_allclose(scene.position[order], ref.position, atol=1e-3)
+    assert summarise(scene).keyframes == summarise(ref).keyframes > 0
 
 
 # --- faults: an error naming the scene, the field and the fault -------------------------
