@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import pickle
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
@@ -120,7 +121,6 @@ class Scene:
     map_category: np.ndarray  # [M] int64 index into MAP_FEATURE_CATEGORIES
     map_points: np.ndarray  # [P, 2] float64, the polylines concatenated
     map_offsets: np.ndarray  # [M + 1] int64: polyline i is map_points[map_offsets[i]:map_offsets[i+1]]
-    map_ignored: int  # map features of types the sparse map does not use
     notes: tuple[str, ...]  # normalisations applied on load
 
     @property
@@ -264,14 +264,16 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
         raise ck.fail(f"tracks['{sdc_id}'].metadata", f"is {type(ego_meta).__name__}, expected dict")
     dataset = str(meta.get("dataset", "unknown"))
     rear_axle = "rear axle" in str(ego_meta.get("position_reference", "")) or dataset == "nuscenes"
-    map_category, map_points, map_offsets, ignored = _parse_map(raw["map_features"], ck)
+    map_category, map_points, map_offsets = _parse_map(raw["map_features"], ck)
+    if lights := len(raw.get("dynamic_map_states") or {}):
+        ck.notes.append(f"{lights} dynamic map states (traffic lights) not used: the model has no input for them")
     return Scene(
         scene_id=str(scene_id), dataset=dataset, file=file, ts=ts, sample_rate=sample_rate,
         track_ids=ids, track_class=track_class, position=position, heading=heading,
         velocity=velocity, size=size, valid=valid, sdc_index=sdc_index,
         ego_center_offset=NUSCENES_REAR_AXLE_TO_CENTER if rear_axle else 0.0,
         map_category=map_category, map_points=map_points, map_offsets=map_offsets,
-        map_ignored=ignored, notes=tuple(ck.notes),
+        notes=tuple(ck.notes),
     )
 
 
@@ -412,7 +414,7 @@ def _category(ftype: str) -> int | None:
 
 
 def _parse_map(features: dict, ck: _Checker):
-    cats, lines, ignored, as_lists = [], [], 0, 0
+    cats, lines, ignored, as_lists = [], [], Counter(), 0
     for fid, feat in features.items():
         where = f"map_features['{fid}']"
         if not isinstance(feat, dict) or "type" not in feat:
@@ -421,7 +423,7 @@ def _parse_map(features: dict, ck: _Checker):
         if cat is None:
             if not str(feat["type"]).startswith(_IGNORED_MAP_TYPES):
                 raise ck.fail(f"{where}.type", f"unknown map feature type '{feat['type']}'")
-            ignored += 1
+            ignored[str(feat["type"])] += 1
             continue
         key = "polyline" if "polyline" in feat else "polygon"
         if key not in feat:
@@ -445,4 +447,7 @@ def _parse_map(features: dict, ck: _Checker):
     offsets = np.zeros(len(lines) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in lines])
     points = np.concatenate(lines) if lines else np.zeros((0, 2))
-    return np.array(cats, dtype=np.int64), points, offsets, ignored
+    if ignored:
+        ck.notes.append("map features the sparse map does not use, skipped: "
+                        + ", ".join(f"{n} {t}" for t, n in sorted(ignored.items())))
+    return np.array(cats, dtype=np.int64), points, offsets

@@ -146,6 +146,16 @@ def test_metadrive_catch_all_types_are_read_and_noted(raw):
     assert "1 map features of type UNKNOWN read as boundary" in scene.notes
 
 
+def test_unused_map_content_is_noted(raw):
+    raw["map_features"]["stop"] = {"type": "STOP_SIGN", "polyline": np.zeros((1, 3)), "lane": []}
+    raw["map_features"]["bump"] = {"type": "SPEED_BUMP", "polygon": np.eye(3)}
+    raw["dynamic_map_states"] = {"7": {"type": "TRAFFIC_LIGHT", "state": {"object_state": ["LANE_STATE_GO"]}}}
+    scene = parse_scene(raw)
+    assert "map features the sparse map does not use, skipped: 1 SPEED_BUMP, 1 STOP_SIGN" in scene.notes
+    assert any(n.startswith("1 dynamic map states (traffic lights) not used") for n in scene.notes)
+    assert len(scene.map_category) == len(raw["map_features"]) - 2
+
+
 def test_argoverse2_layout_loads_and_builds_frames(raw):
     # ScenarioNet's Argoverse 2 converter: bool validity, float32 states, the ego named 'AV',
     # crosswalks as polygons only, no road edges; the same scene must come out
