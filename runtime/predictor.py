@@ -14,6 +14,7 @@ class RuntimePredictor:
     def __init__(self, runtime: Runtime):
         self.runtime = runtime
         self.scene: str | None = None
+        self.cut = {"agents": 0, "map": 0}  # instances cut to fit the model's slots, over all frames
 
     def __call__(self, frame: Frame) -> Prediction:
         if frame.scene_id != self.scene:
@@ -21,6 +22,8 @@ class RuntimePredictor:
             self.scene = frame.scene_id
         cfg = self.runtime.cfg
         fitted = resize_frame(frame, cfg.num_agents, cfg.num_map)
+        self.cut["agents"] += fitted.agents.dropped - frame.agents.dropped
+        self.cut["map"] += fitted.map.dropped - frame.map.dropped
         return to_prediction(fitted, self.runtime.step(fitted))
 
 

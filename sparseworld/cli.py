@@ -155,6 +155,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     rows = [[name] + [("-" if r[key] is None else f"{r[key]:.3f}") for part, key in (("agents", "NDS"), ("map", "mAP"))
                       for r in m["forecast"][part]] for name, m in results["methods"].items()]
     print(format_table(["method", *heads], rows))
+    cut = [("the ground truth (not scored)", results["setup"]["truth_beyond_capacity"])] + [
+        (f"{name}'s inputs", m["inputs_cut"]) for name, m in results["methods"].items() if "inputs_cut" in m]
+    for who, n in cut:
+        if n["agents"] or n["map"]:
+            print(f"warning: capacity cut {n['agents']} agents and {n['map']} map elements from {who}; "
+                  "see report.md", file=sys.stderr)
     print(f"{results['setup']['frames']} keyframes in {results['setup']['seconds']:.1f} s; wrote "
           + ", ".join(str(p) for p in paths))
     return 0

@@ -8,6 +8,7 @@ import pytest
 
 from conftest import NUSCENES
 from sparseworld.cli import main
+from sparseworld.evaluation.report import markdown
 
 TWO_SCENES = ("sd_nuscenes_scene-0061.pkl", "sd_nuscenes_scene-0103.pkl")
 
@@ -108,3 +109,25 @@ def test_a_model_method_gets_the_interval_of_its_smallest_forecast_margin(two_sc
     methods = evaluate([two_scenes], {"projection": projection, "stand-in": constant_velocity}, progress=False)["methods"]
     assert methods["stand-in"]["forecast_margin_interval"] == [0.0, 0.0]
     assert "forecast_margin_interval" not in methods["projection"]
+
+
+def test_eval_counts_what_capacity_cuts(two_scenes, tiny_artifacts):
+    # frames of 12 map slots leave true map elements out (not scored); the tiny model's 64
+    # agent slots cut its inputs in scene-0061's busy frames: both counted, as the frames say
+    from sparseworld.evaluation import EvalConfig, evaluate
+    from sparseworld.runtime.frames import FrameConfig, build_frame, keyframe_steps
+    from sparseworld.runtime.predictor import RuntimePredictor
+    from sparseworld.runtime.runtime import Runtime
+    from sparseworld.runtime.scenes import load_scene, scene_files
+    frame_cfg = FrameConfig(num_map_slots=12)
+    runtime = Runtime.from_artifacts(tiny_artifacts[0])
+    results = evaluate([two_scenes], {"tiny": RuntimePredictor(runtime)}, EvalConfig(frame=frame_cfg), progress=False)
+    frames = [build_frame(s, int(t), frame_cfg) for s in map(load_scene, scene_files(two_scenes))
+              for t in keyframe_steps(s, frame_cfg)]
+    beyond = results["setup"]["truth_beyond_capacity"]
+    assert beyond == {"agents": 0, "map": sum(f.map.dropped for f in frames)} and beyond["map"] > 0
+    cut = sum(max(0, int(f.agents.mask.sum()) - runtime.cfg.num_agents) for f in frames)
+    assert results["methods"]["tiny"]["inputs_cut"] == {"agents": cut, "map": 0} and cut > 0
+    report = markdown(results)
+    assert f"not scored: 0 agents, {beyond['map']} map elements" in report
+    assert f"Inputs cut to fit tiny's slots: {cut} agents, 0 map elements." in report

@@ -36,12 +36,25 @@ def write_report(results: dict, out: Path) -> list[Path]:
     return paths
 
 
+def _capacity_lines(setup: dict, methods: dict) -> list[str]:
+    """What the frames' and the models' slots left out (older results files have no counts)."""
+    if "capacity" not in setup:
+        return []
+    cap, beyond = setup["capacity"], setup["truth_beyond_capacity"]
+    lines = [f"Frames hold {cap['agents']} agents and {cap['map']} map elements; true instances in range "
+             f"beyond that, not scored: {beyond['agents']} agents, {beyond['map']} map elements."]
+    lines += [f"Inputs cut to fit {name}'s slots: {m['inputs_cut']['agents']} agents, "
+              f"{m['inputs_cut']['map']} map elements." for name, m in methods.items() if "inputs_cut" in m]
+    return lines + [""]
+
+
 def markdown(results: dict) -> str:
     setup, methods = results["setup"], results["methods"]
     noise = "oracle" if setup["noise"] == "oracle" else "camera-like perception stand-in"
     lines = ["# sparseworld evaluation", "",
              f"{len(setup['scenes'])} scenes ({', '.join(setup['scenes'])}), {setup['frames']} keyframes, "
              f"predictor inputs: {noise}, ground truth: exact; {setup['seconds']:.1f} s.", ""]
+    lines += _capacity_lines(setup, methods)
     horizons = [f"{t:.1f} s" for t in setup["horizons"]]
     lines += _targets_section(results.get("targets") or check_targets(methods))
     lines += _forecast_section(methods, horizons)
