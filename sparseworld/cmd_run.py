@@ -60,6 +60,7 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
     steps = [keyframe_steps(s, fcfg) for s in scenes]
     choices, timings, gifs, pngs_all = Counter(), [], [], []
     avoided = all_collide = 0
+    dropped = Counter()  # instances in range beyond the model's slots (the lowest scores are cut)
     with open(out / "results.jsonl", "w") as log, \
             tqdm(total=sum(map(len, steps)), desc="run", unit="frame", disable=not progress, file=sys.stderr) as bar:
         for scene, scene_steps in zip(scenes, steps):
@@ -68,6 +69,7 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
             for j, step in enumerate(scene_steps):
                 frame = build_frame(scene, int(step), fcfg, noise)
                 result = runtime.step(frame)
+                dropped.update(agents=frame.agents.dropped, map=frame.map.dropped)
                 log.write(json.dumps(frame_record(frame, result)) + "\n")
                 sel = result.selection
                 choices[sel.selected] += 1
@@ -86,6 +88,7 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
     latency = {k: float(np.median([t[k] for t in timings])) for k in keys}
     return {"frames": len(timings), "scenes": len(scenes), "choices": dict(choices),
             "collisions_avoided": int(avoided), "all_collide": int(all_collide),
+            "dropped": {"agents": dropped["agents"], "map": dropped["map"]},
             "median_ms": latency, "results": out / "results.jsonl", "gifs": gifs, "pngs": pngs_all}
 
 
@@ -98,6 +101,9 @@ def print_summary(summary: dict) -> None:
           + ", ".join(f"{k} {v}" for k, v in sorted(summary["choices"].items()))
           + f"; collisions avoided (refined plan collided, selected did not): {summary['collisions_avoided']}; "
             f"frames where every candidate collided: {summary['all_collide']}")
+    if any(summary["dropped"].values()):
+        print(f"warning: {summary['dropped']['agents']} agents and {summary['dropped']['map']} map elements in range "
+              "did not fit the model's slots (per frame: 'dropped' in results.jsonl)")
     print(f"results: {summary['results']}")
     for g in summary["gifs"]:
         print(f"animation: {g}")

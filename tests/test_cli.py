@@ -1,6 +1,7 @@
 """The ``sparseworld`` command: help everywhere, data check tables and exit codes."""
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -65,3 +66,22 @@ def test_console_script_runs():
     assert exe, "the sparseworld console script is not installed next to this python"
     out = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.startswith("sparseworld ")
+
+
+def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_path, capsys):
+    # the tiny model's 64 agent slots cannot hold scene-0061's busiest frames (up to 147 agents in range)
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    shutil.copy(NUSCENES_0061, scenes)
+    out = tmp_path / "run"
+    assert main(["run", "--artifacts", str(tiny_artifacts[0]), "--scenes", str(scenes), "--out", str(out),
+                 "--noise", "oracle", "--every", "20"]) == 0
+    lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert len(lines) == 39 and {x["scene"] for x in lines} == {"scene-0061"}
+    assert all(x["selected"] in x["candidates"] and len(x["plan"]) == 6 for x in lines)
+    dropped = sum(x["dropped"]["agents"] for x in lines)
+    assert dropped > 0 and all(x["agents"] <= 64 for x in lines)
+    captured = capsys.readouterr()
+    assert f"warning: {dropped} agents and 0 map elements in range did not fit the model's slots" in captured.out
+    assert "39 frames of 1 scenes; ATS chose" in captured.out
+    assert (out / "scene-0061.gif").read_bytes()[:3] == b"GIF" and len(list(out.glob("*.png"))) == 2
