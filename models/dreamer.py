@@ -10,7 +10,9 @@ last layers start at zero, so that an untrained dreamer forecasts by GIA alone (
 constant velocity plus ego motion; map: ego motion, edge-cut polylines continued into
 the view, ``gia.continue_map``). An instance's confidence is a learned change of its
 current confidence's logit (instances stay as sure as they were unless the decoder learns
-otherwise; training asks of an agent's the quality of its forecast).
+otherwise; training asks of an agent's the quality of its forecast). With
+``ModelConfig.map_refine`` off there is no map refinement head: forecast map polylines are
+GIA's, and the decoder learns their confidence.
 """
 from __future__ import annotations
 
@@ -59,7 +61,7 @@ class SparseDreamer(nn.Module):
         self.agent_cls = zero_last(mlp(d, 1))  # a change of the agent's confidence logit
         self.agent_reg = zero_last(mlp(d, 11))
         self.map_cls = zero_last(mlp(d, 1))  # a change of the element's confidence logit
-        self.map_reg = zero_last(mlp(d, 2 * cfg.map_points))
+        self.map_reg = zero_last(mlp(d, 2 * cfg.map_points)) if cfg.map_refine else None
 
     def _action_tokens(self, action: torch.Tensor) -> torch.Tensor:
         """The action condition as P + 2 tokens: velocity, each waypoint, command."""
@@ -105,6 +107,6 @@ class SparseDreamer(nn.Module):
         yaw = anchor[..., ANCHOR_SIN_COS]
         anchor = with_fields(anchor, (ANCHOR_SIN_COS, yaw / yaw.norm(dim=-1, keepdim=True).clamp_min(1e-6)))
         agent_score_next = torch.sigmoid(self.agent_cls(x_agent)[..., 0] + _logit(agent_score))
-        map_next = map_gia + self.map_reg(x_map)
+        map_next = map_gia + self.map_reg(x_map) if self.map_reg is not None else map_gia
         map_score_next = torch.sigmoid(self.map_cls(x_map)[..., 0] + _logit(map_score))
         return anchor, x_agent, agent_score_next, map_next, x_map, map_score_next, x_ego

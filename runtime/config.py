@@ -1,8 +1,8 @@
 """Model configurations: the one home of every size (tiny, small, paper).
 
-Plain dataclass of ints and floats, torch-free: the models are built from it, export writes
-it into the manifest, and the runtime reads it back with :func:`ModelConfig.from_dict`,
-which refuses unknown keys.
+Plain dataclass of ints, floats and one switch, torch-free: the models are built from it,
+export writes it into the manifest, and the runtime reads it back with
+:func:`ModelConfig.from_dict`, which refuses unknown keys.
 """
 from __future__ import annotations
 
@@ -44,6 +44,10 @@ class ModelConfig:
     ego_length: float = 4.08  # the fixed ego anchor's box (nuScenes' Renault Zoe)
     ego_width: float = 1.85
     ego_height: float = 1.56
+    # the decoder's refinement of forecast map polylines on top of Global Instance Alignment
+    # (ego motion, edge-cut polylines continued); off in `small`, whose forecast map is better
+    # without it on both held-out sets (README, Evaluation)
+    map_refine: bool = True
 
     def __post_init__(self):
         if self.embed_dims % self.num_heads:
@@ -87,7 +91,7 @@ CONFIGS = {
     # the model we train on this CPU and ship
     "small": ModelConfig(name="small", embed_dims=128, num_heads=4, ffn_dims=256, num_agents=256, num_map=64,
                          cache_frames=4, future_steps=4, planner_layers=2, decoder_layers=2, refiner_layers=1,
-                         topk_agents=50, topk_map=10, fourier_bands=6),
+                         topk_agents=50, topk_map=10, fourier_bands=6, map_refine=False),
     # SparseWorld on SparseDrive-S: what the benchmarks measure
     "paper": ModelConfig(name="paper", embed_dims=256, num_heads=8, ffn_dims=1024, num_agents=900, num_map=100,
                          cache_frames=4, future_steps=4, planner_layers=3, decoder_layers=3, refiner_layers=1,

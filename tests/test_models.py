@@ -214,6 +214,28 @@ def test_untrained_heads_start_from_their_priors():
     torch.testing.assert_close(head["motion"][0], expected)
 
 
+@pytest.mark.parametrize("map_refine", [False, True])
+def test_map_refine_switch(map_refine):
+    # off: the forecast map is Global Instance Alignment's whatever the decoder's weights; on:
+    # trained (here: random) weights move it
+    from dataclasses import replace
+    cfg = replace(get_config("tiny"), map_refine=map_refine)
+    step = build_stages(cfg)["dreamer_step"]
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for prm in step.parameters():
+            prm.normal_(0.0, 0.2)
+    feeds = example_inputs("dreamer_step", cfg)
+    with torch.no_grad():
+        out = dict(zip(CONTRACTS["dreamer_step"].output_names, step(*feeds.values())))
+    q, m = cfg.map_points, cfg.num_map
+    now = feeds["map_anchor"].reshape(-1, m, q, 2)
+    gia = continue_map(now, align_map(feeds["map_anchor"], feeds["ego_motion"]).reshape(-1, m, q, 2),
+                       feeds["ego_motion"], cfg.frame_config().map_range).reshape(-1, m, 2 * q)
+    assert (step.dreamer.map_reg is None) == (not map_refine)
+    assert torch.equal(out["next_map_anchor"], gia) == (not map_refine)
+
+
 def test_analytic_flops_match_the_flop_counter():
     from torch.nn.attention import SDPBackend, sdpa_kernel
     from torch.utils.flop_counter import FlopCounterMode

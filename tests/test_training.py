@@ -335,3 +335,24 @@ def test_warm_start_makes_the_refiners_equal_the_baseline_heads():
         warm_start(stages, 2)
         fmp, b = stages["future_planner"].state_dict(), base.state_dict()
         assert all(torch.equal(v, b[k]) for k, v in fmp.items())
+
+
+def test_init_trains_the_checkpoint_s_own_config(cache, tmp_path, capsys):
+    # a checkpoint made before its preset changed keeps its config (here: the map refinement off)
+    from dataclasses import replace
+
+    from sparseworld.models.checkpoint import save_checkpoint
+    from sparseworld.models.stages import build_stages
+    from sparseworld.runtime.config import get_config
+    from sparseworld.runtime.errors import SparseWorldError
+    cfg = replace(get_config("tiny"), map_refine=False)
+    save_checkpoint(tmp_path / "a.safetensors", cfg, build_stages(cfg))
+    t = Trainer(_config(cache, stages=(2,), steps=(1, 2, 1)), tmp_path / "b.safetensors", init=tmp_path / "a.safetensors",
+                threads=1, progress=False)
+    assert t.cfg == cfg and "map_refine False (preset True)" in capsys.readouterr().err
+    t.run()
+    trained, stages, _ = load_checkpoint(tmp_path / "b.safetensors")
+    assert trained == cfg and stages["dreamer_step"].dreamer.map_reg is None
+    with pytest.raises(SparseWorldError, match="checkpoint config 'tiny' differs from --config 'small'"):
+        Trainer(_config(cache, config="small"), tmp_path / "c.safetensors", init=tmp_path / "a.safetensors",
+                threads=1, progress=False)

@@ -552,9 +552,16 @@ class Trainer:
         self.cfg = get_config(tc.config)
         if init:
             cfg, self.stages, _ = load_checkpoint(init)
-            if cfg != self.cfg:
+            if cfg.name != self.cfg.name:
                 raise SparseWorldError(f"--init {init}: checkpoint config '{cfg.name}' differs from --config "
                                        f"'{self.cfg.name}'")
+            if cfg != self.cfg:  # a checkpoint made before the preset changed: it keeps its own config
+                changed = [f"{k} {v} (preset {getattr(self.cfg, k)})" for k, v in cfg.to_dict().items()
+                           if v != getattr(self.cfg, k)]
+                if self.d.main:
+                    print(f"--init {init}: trains the checkpoint's config, which differs from the preset "
+                          f"'{cfg.name}' in {', '.join(changed)}", file=sys.stderr)
+                self.cfg = cfg
         else:
             self.stages = build_stages(self.cfg, seed=tc.seed)
         names = [f"{n}.{k}" for n, s in self.stages.items() for k, _ in s.named_parameters()]
