@@ -107,6 +107,6 @@ class SparseDreamer(nn.Module):
         yaw = anchor[..., ANCHOR_SIN_COS]
         anchor = with_fields(anchor, (ANCHOR_SIN_COS, yaw / yaw.norm(dim=-1, keepdim=True).clamp_min(1e-6)))
         agent_score_next = torch.sigmoid(self.agent_cls(x_agent)[..., 0] + _logit(agent_score))
-        map_next = map_gia + self.map_reg(x_map) if self.map_reg is not None else map_gia
+        map_next = map_gia if self.map_reg is None else map_gia + self.map_reg(x_map)
         map_score_next = torch.sigmoid(self.map_cls(x_map)[..., 0] + _logit(map_score))
         return anchor, x_agent, agent_score_next, map_next, x_map, map_score_next, x_ego

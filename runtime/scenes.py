@@ -6,9 +6,11 @@ then validated and normalised into a :class:`Scene` of flat float64 arrays. Conv
 differ in small ways; the accepted variations are normalised and recorded in
 ``Scene.notes`` (never silently): polylines as lists of tuples or ``[N, 2]``, sizes as
 ``[T]`` or ``[T, 1]``, velocities with zeros at track ends, headings in degrees, ego
-length/width swapped, and MetaDrive's catch-all types that ScenarioNet's Waymo converter
-writes (track ``UNSET``, read as ``OTHER``; map ``UNKNOWN``, an unknown road line or edge,
-read as a boundary as MetaDrive's ``is_road_boundary_line`` does). Anything else that is malformed raises :class:`SceneError` naming
+length/width swapped, and MetaDrive's catch-all types (tracks ``UNSET``, as ScenarioNet's
+Waymo converter writes them, and ``TRAFFIC_OBJECT``, read as ``OTHER``; map ``UNKNOWN``, an
+unknown road line or edge, read as a boundary as MetaDrive's ``is_road_boundary_line``
+does). Content the model has no input for (stop signs, speed bumps, driveways, traffic-light
+states) is skipped and counted in the notes too. Anything else that is malformed raises :class:`SceneError` naming
 the scene, the field and the fault.
 """
 from __future__ import annotations
@@ -121,7 +123,7 @@ class Scene:
     map_category: np.ndarray  # [M] int64 index into MAP_FEATURE_CATEGORIES
     map_points: np.ndarray  # [P, 2] float64, the polylines concatenated
     map_offsets: np.ndarray  # [M + 1] int64: polyline i is map_points[map_offsets[i]:map_offsets[i+1]]
-    notes: tuple[str, ...]  # normalisations applied on load
+    notes: tuple[str, ...]  # normalisations applied on load, content skipped
 
     @property
     def num_steps(self) -> int:
@@ -265,7 +267,11 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
     dataset = str(meta.get("dataset", "unknown"))
     rear_axle = "rear axle" in str(ego_meta.get("position_reference", "")) or dataset == "nuscenes"
     map_category, map_points, map_offsets = _parse_map(raw["map_features"], ck)
-    if lights := len(raw.get("dynamic_map_states") or {}):
+    lights = raw.get("dynamic_map_states")
+    lights = {} if lights is None else lights
+    if not isinstance(lights, dict):
+        raise ck.fail("dynamic_map_states", f"is {type(lights).__name__}, expected dict")
+    if lights := len(lights):
         ck.notes.append(f"{lights} dynamic map states (traffic lights) not used: the model has no input for them")
     return Scene(
         scene_id=str(scene_id), dataset=dataset, file=file, ts=ts, sample_rate=sample_rate,

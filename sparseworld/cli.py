@@ -36,9 +36,11 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
                         description="Load every *.pkl scene of each folder with the restricted unpickler, "
                                     "validate it, build its 2 Hz keyframes, and print one row per scene "
                                     "(duration, keyframes, agents by class, map features by class, "
-                                    "instances per frame in range). Exits 1 if any scene is invalid.")
+                                    "instances per frame in range), then each scene's notes: what was "
+                                    "normalised on load (e.g. catch-all types read as ours) and what was "
+                                    "skipped (e.g. stop signs, traffic lights). Exits 1 if any scene is invalid.")
     c.add_argument("folders", nargs="+", type=Path, help="folders of ScenarioNet *.pkl scenes")
-    c.add_argument("--quiet", action="store_true", help="print only the totals and the errors")
+    c.add_argument("--quiet", action="store_true", help="print only the totals and the errors (no rows, no notes)")
     c.set_defaults(func=_cmd_data_check)
 
     s = dsub.add_parser("sumo", help="generate ScenarioNet scenes with the SUMO traffic simulator",
@@ -137,6 +139,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from sparseworld.evaluation import EvalConfig, evaluate, write_report
     from sparseworld.evaluation.harness import PredictorUnavailable, make_predictor
+    from sparseworld.evaluation.report import capacity_cuts
     from sparseworld.runtime.frames import FrameConfig
     from sparseworld.runtime.noise import NoiseConfig
     from sparseworld.runtime.predictions import FORECAST_HORIZONS
@@ -155,9 +158,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     rows = [[name] + [("-" if r[key] is None else f"{r[key]:.3f}") for part, key in (("agents", "NDS"), ("map", "mAP"))
                       for r in m["forecast"][part]] for name, m in results["methods"].items()]
     print(format_table(["method", *heads], rows))
-    cut = [("the ground truth (not scored)", results["setup"]["truth_beyond_capacity"])] + [
-        (f"{name}'s inputs", m["inputs_cut"]) for name, m in results["methods"].items() if "inputs_cut" in m]
-    for who, n in cut:
+    for who, n in capacity_cuts(results):
         if n["agents"] or n["map"]:
             print(f"warning: capacity cut {n['agents']} agents and {n['map']} map elements from {who}; "
                   "see report.md", file=sys.stderr)

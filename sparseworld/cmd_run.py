@@ -103,7 +103,7 @@ def print_summary(summary: dict) -> None:
             f"frames where every candidate collided: {summary['all_collide']}")
     if any(summary["dropped"].values()):
         print(f"warning: {summary['dropped']['agents']} agents and {summary['dropped']['map']} map elements in range "
-              "did not fit the model's slots (per frame: 'dropped' in results.jsonl)")
+              "did not fit the model's slots (per frame: 'dropped' in results.jsonl)", file=sys.stderr)
     print(f"results: {summary['results']}")
     for g in summary["gifs"]:
         print(f"animation: {g}")

@@ -29,7 +29,7 @@ class SceneSummary:
     agents_per_frame: float  # mean agents in range per keyframe
     map_per_frame: float  # mean map elements in range per keyframe
     dropped: int  # instances beyond slot capacity over all keyframes
-    notes: tuple[str, ...]  # normalisations applied on load (Scene.notes)
+    notes: tuple[str, ...]  # Scene.notes: normalisations applied on load, content skipped
 
 
 def summarise(scene: Scene, cfg: FrameConfig = FrameConfig(ground_truth=False)) -> SceneSummary:

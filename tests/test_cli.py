@@ -82,6 +82,6 @@ def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_pa
     dropped = sum(x["dropped"]["agents"] for x in lines)
     assert dropped > 0 and all(x["agents"] <= 64 for x in lines)
     captured = capsys.readouterr()
-    assert f"warning: {dropped} agents and 0 map elements in range did not fit the model's slots" in captured.out
+    assert f"warning: {dropped} agents and 0 map elements in range did not fit the model's slots" in captured.err
     assert "39 frames of 1 scenes; ATS chose" in captured.out
     assert (out / "scene-0061.gif").read_bytes()[:3] == b"GIF" and len(list(out.glob("*.png"))) == 2

@@ -8,7 +8,8 @@ import pytest
 
 from conftest import NUSCENES
 from sparseworld.cli import main
-from sparseworld.evaluation.report import markdown
+from sparseworld.evaluation.report import capacity_cuts, markdown
+from sparseworld.runtime.noise import NoiseConfig
 
 TWO_SCENES = ("sd_nuscenes_scene-0061.pkl", "sd_nuscenes_scene-0103.pkl")
 
@@ -121,7 +122,8 @@ def test_eval_counts_what_capacity_cuts(two_scenes, tiny_artifacts):
     from sparseworld.runtime.scenes import load_scene, scene_files
     frame_cfg = FrameConfig(num_map_slots=12)
     runtime = Runtime.from_artifacts(tiny_artifacts[0])
-    results = evaluate([two_scenes], {"tiny": RuntimePredictor(runtime)}, EvalConfig(frame=frame_cfg), progress=False)
+    predictor = RuntimePredictor(runtime)
+    results = evaluate([two_scenes], {"tiny": predictor}, EvalConfig(frame=frame_cfg), progress=False)
     frames = [build_frame(s, int(t), frame_cfg) for s in map(load_scene, scene_files(two_scenes))
               for t in keyframe_steps(s, frame_cfg)]
     beyond = results["setup"]["truth_beyond_capacity"]
@@ -129,5 +131,15 @@ def test_eval_counts_what_capacity_cuts(two_scenes, tiny_artifacts):
     cut = sum(max(0, int(f.agents.mask.sum()) - runtime.cfg.num_agents) for f in frames)
     assert results["methods"]["tiny"]["inputs_cut"] == {"agents": cut, "map": 0} and cut > 0
     report = markdown(results)
-    assert f"not scored: 0 agents, {beyond['map']} map elements" in report
-    assert f"Inputs cut to fit tiny's slots: {cut} agents, 0 map elements." in report
+    assert f"- from the ground truth (not scored): 0 agents, {beyond['map']} map elements" in report
+    assert f"- from tiny's inputs, to fit its slots: {cut} agents, 0 map elements" in report
+    assert [who for who, _ in capacity_cuts(results)] == ["the ground truth (not scored)",
+                                                          "tiny's inputs, to fit its slots"]
+    # noisy inputs have drops of their own; the same predictor again counts only the new run's cuts
+    noisy = evaluate([two_scenes], {"tiny": predictor}, EvalConfig(frame_cfg, NoiseConfig.camera_like(0)), progress=False)
+    inputs = [build_frame(s, int(t), frame_cfg, NoiseConfig.camera_like(0))
+              for s in map(load_scene, scene_files(two_scenes)) for t in keyframe_steps(s, frame_cfg)]
+    assert noisy["setup"]["inputs_beyond_capacity"] == {"agents": 0, "map": sum(f.map.dropped for f in inputs)}
+    assert noisy["methods"]["tiny"]["inputs_cut"]["agents"] == sum(
+        max(0, int(f.agents.mask.sum()) - runtime.cfg.num_agents) for f in inputs)
+    assert "the noisy inputs" in [who for who, _ in capacity_cuts(noisy)]

@@ -1,6 +1,7 @@
 """Scene loading: every shipped scene, the restricted unpickler, accepted variations, faults."""
 from __future__ import annotations
 
+import copy
 import os
 import pickle
 
@@ -10,7 +11,7 @@ import pytest
 from conftest import NUSCENES_0061, shipped_files
 from sparseworld.runtime import SceneError, load_scene
 from sparseworld.runtime.scenes import MAP_FEATURE_CATEGORIES, parse_scene, write_scene
-from sparseworld.datacheck import summarise
+from sparseworld.runtime.frames import FrameConfig, build_frame, keyframe_steps
 from sparseworld.runtime.spec import AGENT_CLASSES
 
 
@@ -135,12 +136,15 @@ def test_crosswalk_polygon_becomes_a_closed_outline(raw):
 
 def test_metadrive_catch_all_types_are_read_and_noted(raw):
     # ScenarioNet's Waymo converter writes UNSET agents and UNKNOWN road lines / edges
-    tid = next(k for k in raw["tracks"] if k != "ego")
+    tid, obj = [k for k in raw["tracks"] if k != "ego"][:2]
     fid, line = next((k, f) for k, f in raw["map_features"].items() if f["type"].startswith("ROAD_LINE_"))
     raw["tracks"][tid]["type"] = "UNSET"
+    raw["tracks"][obj]["type"] = "TRAFFIC_OBJECT"
     line["type"] = "UNKNOWN"
     scene = parse_scene(raw)
     assert AGENT_CLASSES[scene.track_class[scene.track_ids.index(tid)]] == "OTHER"
+    assert AGENT_CLASSES[scene.track_class[scene.track_ids.index(obj)]] == "OTHER"
+    assert "1 tracks of type TRAFFIC_OBJECT read as OTHER" in scene.notes
     assert MAP_FEATURE_CATEGORIES[scene.map_category[list(raw["map_features"]).index(fid)]] == "boundary"
     assert "1 tracks of type UNSET read as OTHER" in scene.notes
     assert "1 map features of type UNKNOWN read as boundary" in scene.notes
@@ -158,25 +162,34 @@ def test_unused_map_content_is_noted(raw):
 
 def test_argoverse2_layout_loads_and_builds_frames(raw):
     # ScenarioNet's Argoverse 2 converter: bool validity, float32 states, the ego named 'AV',
-    # crosswalks as polygons only, no road edges; the same scene must come out
-    ref = parse_scene(raw)
+    # crosswalks as polygons only, no road edges; the agents must come out as before
+    raw["metadata"]["dataset"] = "av2"
+    raw["tracks"]["ego"]["metadata"].pop("position_reference", None)
+    ref = parse_scene(copy.deepcopy(raw))
     raw["tracks"]["AV"] = raw["tracks"].pop("ego")
-    raw["metadata"]["sdc_id"], raw["metadata"]["dataset"] = "AV", "av2"
-    raw["tracks"]["AV"]["metadata"].pop("position_reference", None)
+    raw["metadata"]["sdc_id"] = "AV"
     for tr in raw["tracks"].values():
         st = tr["state"]
         st["valid"] = st["valid"] > 0
         for k in ("position", "heading", "velocity", "length", "width", "height"):
             st[k] = st[k].astype(np.float32)
+    for k in [k for k, f in raw["map_features"].items() if f["type"].startswith("ROAD_EDGE_")]:
+        del raw["map_features"][k]
+    centre = ref.position[ref.sdc_index, 50, :2]
+    square = np.array([[0, 0, 0], [4, 0, 0], [4, 3, 0], [0, 3, 0]]) + np.r_[centre, 0]
+    raw["map_features"]["xw"] = {"type": "CROSSWALK", "polygon": square.astype(np.float32)}
     scene = parse_scene(raw)
-    assert scene.dataset == "av2" and scene.track_ids[scene.sdc_index] == "AV"
-    order = [scene.track_ids.index("AV" if t == "ego" else t) for t in ref.track_ids]
-    np.testing.assert_array_equal(scene.valid[order], ref.valid)
-    np.testing.assert_allclose(scene.position[order], ref.position, atol=1e-3)
-    assert summarise(scene).keyframes == summarise(ref).keyframes > 0
+    assert scene.track_ids[scene.sdc_index] == "AV"
+    cats = [MAP_FEATURE_CATEGORIES[c] for c in scene.map_category]
+    assert "boundary" not in cats and cats.count("ped_crossing") == 1
+    cfg = FrameConfig()
+    steps = keyframe_steps(ref, cfg)
+    assert np.array_equal(steps, keyframe_steps(scene, cfg)) and len(steps) > 30
+    for t in steps:
+        a, b = build_frame(ref, int(t), cfg).agents, build_frame(scene, int(t), cfg).agents
+        assert a.count == b.count
+        np.testing.assert_allclose(b.anchors[b.mask], a.anchors[a.mask], atol=2e-3)
 
-
-# --- faults: an error naming the scene, the field and the fault -------------------------
 
 def _fault(raw, match):
     with pytest.raises(SceneError, match=match) as err:
@@ -205,6 +218,11 @@ def test_unknown_track_type(raw):
     tid = next(iter(raw["tracks"]))
     raw["tracks"][tid]["type"] = "SPACESHIP"
     _fault(raw, r"\.type: unknown type 'SPACESHIP'")
+
+
+def test_dynamic_map_states_not_a_dict(raw):
+    raw["dynamic_map_states"] = np.zeros(3)
+    _fault(raw, r"dynamic_map_states: is ndarray, expected dict")
 
 
 def test_missing_top_level_key(raw):

@@ -350,7 +350,10 @@ def test_init_trains_the_checkpoint_s_own_config(cache, tmp_path, capsys):
     t = Trainer(_config(cache, stages=(2,), steps=(1, 2, 1)), tmp_path / "b.safetensors", init=tmp_path / "a.safetensors",
                 threads=1, progress=False)
     assert t.cfg == cfg and "map_refine False (preset True)" in capsys.readouterr().err
-    t.run()
+    assert t.run(until=1) is None  # interrupted: the resumed run keeps the checkpoint's config too
+    resumed = Trainer.resume(t.state_path, tmp_path / "b.safetensors", threads=1, progress=False)
+    assert resumed.cfg == cfg
+    resumed.run()
     trained, stages, _ = load_checkpoint(tmp_path / "b.safetensors")
     assert trained == cfg and stages["dreamer_step"].dreamer.map_reg is None
     with pytest.raises(SparseWorldError, match="checkpoint config 'tiny' differs from --config 'small'"):

@@ -542,14 +542,15 @@ class Trainer:
 
     def __init__(self, tc: TrainConfig, out: str | Path, state_path: str | Path | None = None,
                  init: str | Path | None = None, threads: int | None = None, progress: bool = True,
-                 d: Dist | None = None):
+                 d: Dist | None = None, config: ModelConfig | None = None):
+        """``config``: the model's (a resumed state's own); default the preset ``tc.config`` names."""
         self.tc, self.out = tc, Path(out)
         self.state_path = Path(state_path) if state_path else default_state_path(self.out)
         self.d = d or init_distributed()
         if threads:
             torch.set_num_threads(threads)
         self.progress = progress and self.d.main
-        self.cfg = get_config(tc.config)
+        self.cfg = config or get_config(tc.config)
         if init:
             cfg, self.stages, _ = load_checkpoint(init)
             if cfg.name != self.cfg.name:
@@ -836,7 +837,8 @@ class Trainer:
         tc = TrainConfig.from_json(meta["train"])
         if overrides:
             tc = replace(tc, **overrides)
-        t = cls(tc, out, state_path=path, threads=threads, progress=progress, d=d)
+        t = cls(tc, out, state_path=path, threads=threads, progress=progress, d=d,
+                config=ModelConfig.from_dict(json.loads(meta["config"])))
         prog = json.loads(meta["progress"])
         if prog["world"] != t.d.world:
             raise SparseWorldError(f"resume: the state was written by {prog['world']} processes, this run has "

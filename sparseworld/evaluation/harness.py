@@ -163,15 +163,18 @@ def evaluate(folders: Sequence[Path], predictors: dict[str, Predictor], cfg: Eva
     scenes = [load_scene(f) for f in files]
     steps = [keyframe_steps(s, frame_cfg) for s in scenes]
     metrics = {name: MethodMetrics(frame_cfg.map_range) for name in predictors}
-    beyond = {"agents": 0, "map": 0}  # true instances in range beyond the frames' capacity: not scored
+    # instances in range beyond the frames' capacity: true ones (not scored) and, with noise, the inputs'
+    beyond = {"truth": {"agents": 0, "map": 0}, "inputs": {"agents": 0, "map": 0}}
+    cut_before = {name: dict(p.cut) for name, p in predictors.items() if hasattr(p, "cut")}
     start = perf_counter()
     with tqdm(total=sum(map(len, steps)), desc="eval", unit="frame", disable=not progress, file=sys.stderr) as bar:
         for scene, scene_steps in zip(scenes, steps):
             for step in scene_steps:
                 truth = build_frame(scene, int(step), frame_cfg)
                 inputs = truth if cfg.noise.is_oracle else build_frame(scene, int(step), frame_cfg, cfg.noise)
-                beyond["agents"] += truth.agents.dropped
-                beyond["map"] += truth.map.dropped
+                for side, frame in (("truth", truth), ("inputs", inputs)):
+                    beyond[side]["agents"] += frame.agents.dropped
+                    beyond[side]["map"] += frame.map.dropped
                 for name, predict in predictors.items():
                     t = perf_counter()
                     pred = predict(inputs)
@@ -182,14 +185,13 @@ def evaluate(folders: Sequence[Path], predictors: dict[str, Predictor], cfg: Eva
     if progress:
         print(f"eval: scoring, with bootstrap intervals ({DRAWS} resamples of the frames)", file=sys.stderr)
     methods = forecast_margin_intervals({name: m.result() for name, m in metrics.items()}, metrics)
-    for name, predict in predictors.items():  # model predictors count what they cut to fit their slots
-        if (cut := getattr(predict, "cut", None)) is not None:
-            methods[name]["inputs_cut"] = dict(cut)
+    for name, before in cut_before.items():  # model predictors count what they cut to fit their slots
+        methods[name]["inputs_cut"] = {k: v - before[k] for k, v in predictors[name].cut.items()}
     return {
         "setup": {"folders": [str(f) for f in folders], "scenes": [s.scene_id for s in scenes],
                   "frames": int(sum(map(len, steps))), "horizons": list(FORECAST_HORIZONS),
                   "capacity": {"agents": frame_cfg.num_agent_slots, "map": frame_cfg.num_map_slots},
-                  "truth_beyond_capacity": beyond,
+                  "truth_beyond_capacity": beyond["truth"], "inputs_beyond_capacity": beyond["inputs"],
                   "noise": "oracle" if cfg.noise.is_oracle else asdict(cfg.noise),
                   "seconds": perf_counter() - start},  # predicting and scoring
         "methods": methods,

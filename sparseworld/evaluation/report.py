@@ -36,15 +36,21 @@ def write_report(results: dict, out: Path) -> list[Path]:
     return paths
 
 
-def _capacity_lines(setup: dict, methods: dict) -> list[str]:
-    """What the frames' and the models' slots left out (older results files have no counts)."""
-    if "capacity" not in setup:
-        return []
-    cap, beyond = setup["capacity"], setup["truth_beyond_capacity"]
-    lines = [f"Frames hold {cap['agents']} agents and {cap['map']} map elements; true instances in range "
-             f"beyond that, not scored: {beyond['agents']} agents, {beyond['map']} map elements."]
-    lines += [f"Inputs cut to fit {name}'s slots: {m['inputs_cut']['agents']} agents, "
-              f"{m['inputs_cut']['map']} map elements." for name, m in methods.items() if "inputs_cut" in m]
+def capacity_cuts(results: dict) -> list[tuple[str, dict]]:
+    """(whose instances, counts of agents and map elements) that capacities cut, for the report and warnings."""
+    setup = results["setup"]
+    cuts = [("the ground truth (not scored)", setup["truth_beyond_capacity"])]
+    if setup["noise"] != "oracle":  # oracle inputs are the truth frames
+        cuts.append(("the noisy inputs", setup["inputs_beyond_capacity"]))
+    return cuts + [(f"{name}'s inputs, to fit its slots", m["inputs_cut"])
+                   for name, m in results["methods"].items() if "inputs_cut" in m]
+
+
+def _capacity_lines(results: dict) -> list[str]:
+    cap = results["setup"]["capacity"]
+    lines = [f"Frames hold {cap['agents']} agents and {cap['map']} map elements in range; cut beyond that or "
+             "to fit a model's slots (the lowest scores):"]
+    lines += [f"- from {who}: {n['agents']} agents, {n['map']} map elements" for who, n in capacity_cuts(results)]
     return lines + [""]
 
 
@@ -54,7 +60,7 @@ def markdown(results: dict) -> str:
     lines = ["# sparseworld evaluation", "",
              f"{len(setup['scenes'])} scenes ({', '.join(setup['scenes'])}), {setup['frames']} keyframes, "
              f"predictor inputs: {noise}, ground truth: exact; {setup['seconds']:.1f} s.", ""]
-    lines += _capacity_lines(setup, methods)
+    lines += _capacity_lines(results)
     horizons = [f"{t:.1f} s" for t in setup["horizons"]]
     lines += _targets_section(results.get("targets") or check_targets(methods))
     lines += _forecast_section(methods, horizons)
