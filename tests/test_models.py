@@ -300,3 +300,12 @@ def test_slot_attention_is_the_block_over_each_tokens_concatenated_queue():
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
     alone = block(x[:1, :1], pos[:1, :1], x[:1, :1], self_pos[:1, :1], torch.ones(1, 1, dtype=torch.bool))
     torch.testing.assert_close(got[:1, :1], alone, atol=1e-5, rtol=1e-5)
+
+
+def test_the_shipped_checkpoint_is_the_small_preset():
+    # one source of truth: a preset change without a new checkpoint (or the reverse) fails here
+    from sparseworld.models.checkpoint import load_checkpoint
+    from sparseworld.paths import shipped_checkpoint
+    cfg, stages, _ = load_checkpoint(shipped_checkpoint())
+    assert cfg == get_config("small") and not cfg.map_refine
+    assert stages["dreamer_step"].dreamer.map_reg is None
