@@ -81,7 +81,9 @@ def _dreamer(cfg: ModelConfig) -> int:
     layers = sum(attention_flops(d, n, n) + slot_attention_flops(d, frames, n)
                  + (attention_flops(d, n, n) if i else 0) + attention_flops(d, n, p + 2) + _ffn(cfg, n)
                  for i in range(cfg.decoder_layers))
-    heads = _mlp(a, d, 1) + _mlp(a, d, 11) + _mlp(m, d, 1) + (_mlp(m, d, 2 * cfg.map_points) if cfg.map_refine else 0)
+    heads = _mlp(a, d, 1) + _mlp(a, d, 11) + _mlp(m, d, 1)
+    if cfg.map_refine:
+        heads += _mlp(m, d, 2 * cfg.map_points)
     return embeds + layers + heads
 
 

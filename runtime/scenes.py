@@ -10,8 +10,8 @@ length/width swapped, and MetaDrive's catch-all types (tracks ``UNSET``, as Scen
 Waymo converter writes them, and ``TRAFFIC_OBJECT``, read as ``OTHER``; map ``UNKNOWN``, an
 unknown road line or edge, read as a boundary as MetaDrive's ``is_road_boundary_line``
 does). Content the model has no input for (stop signs, speed bumps, driveways, traffic-light
-states) is skipped and counted in the notes too. Anything else that is malformed raises :class:`SceneError` naming
-the scene, the field and the fault.
+states) is skipped and counted in the notes too. Anything else that is malformed raises
+:class:`SceneError` naming the scene, the field and the fault.
 """
 from __future__ import annotations
 

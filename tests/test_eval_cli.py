@@ -136,7 +136,8 @@ def test_eval_counts_what_capacity_cuts(two_scenes, tiny_artifacts):
     assert [who for who, _ in capacity_cuts(results)] == ["the ground truth (not scored)",
                                                           "tiny's inputs, to fit its slots"]
     # noisy inputs have drops of their own; the same predictor again counts only the new run's cuts
-    noisy = evaluate([two_scenes], {"tiny": predictor}, EvalConfig(frame_cfg, NoiseConfig.camera_like(0)), progress=False)
+    noisy = evaluate([two_scenes], {"tiny": predictor}, EvalConfig(frame_cfg, NoiseConfig.camera_like(0)),
+                     progress=False)
     inputs = [build_frame(s, int(t), frame_cfg, NoiseConfig.camera_like(0))
               for s in map(load_scene, scene_files(two_scenes)) for t in keyframe_steps(s, frame_cfg)]
     assert noisy["setup"]["inputs_beyond_capacity"] == {"agents": 0, "map": sum(f.map.dropped for f in inputs)}

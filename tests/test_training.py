@@ -347,8 +347,8 @@ def test_init_trains_the_checkpoint_s_own_config(cache, tmp_path, capsys):
     from sparseworld.runtime.errors import SparseWorldError
     cfg = replace(get_config("tiny"), map_refine=False)
     save_checkpoint(tmp_path / "a.safetensors", cfg, build_stages(cfg))
-    t = Trainer(_config(cache, stages=(2,), steps=(1, 2, 1)), tmp_path / "b.safetensors", init=tmp_path / "a.safetensors",
-                threads=1, progress=False)
+    t = Trainer(_config(cache, stages=(2,), steps=(1, 2, 1)), tmp_path / "b.safetensors",
+                init=tmp_path / "a.safetensors", threads=1, progress=False)
     assert t.cfg == cfg and "map_refine False (preset True)" in capsys.readouterr().err
     assert t.run(until=1) is None  # interrupted: the resumed run keeps the checkpoint's config too
     resumed = Trainer.resume(t.state_path, tmp_path / "b.safetensors", threads=1, progress=False)
