@@ -267,12 +267,11 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
     dataset = str(meta.get("dataset", "unknown"))
     rear_axle = "rear axle" in str(ego_meta.get("position_reference", "")) or dataset == "nuscenes"
     map_category, map_points, map_offsets = _parse_map(raw["map_features"], ck)
-    lights = raw.get("dynamic_map_states")
-    lights = {} if lights is None else lights
-    if not isinstance(lights, dict):
-        raise ck.fail("dynamic_map_states", f"is {type(lights).__name__}, expected dict")
-    if lights := len(lights):
-        ck.notes.append(f"{lights} dynamic map states (traffic lights) not used: the model has no input for them")
+    states = raw.get("dynamic_map_states")
+    if states is not None and not isinstance(states, dict):
+        raise ck.fail("dynamic_map_states", f"is {type(states).__name__}, expected dict")
+    if states:
+        ck.notes.append(f"{len(states)} dynamic map states (traffic lights) not used: the model has no input for them")
     return Scene(
         scene_id=str(scene_id), dataset=dataset, file=file, ts=ts, sample_rate=sample_rate,
         track_ids=ids, track_class=track_class, position=position, heading=heading,
