@@ -148,7 +148,9 @@ def slot_attention(block: AttentionBlock, x: torch.Tensor, pos: torch.Tensor, se
     masked keys) written out for a queue of 1 + L keys, without concatenating the queue: the
     context's keys and values are projected once per layer and no ``[B*N, 1 + L, D]`` copies
     are made (they were most of the stages' peak memory). The token itself is always a valid
-    key, so no row is fully masked (an empty cache included).
+    key, so no row is fully masked (an empty cache included). The context is projected as
+    ``[B*N*L, D]`` rows: on the 3-D view, torch.compile (inductor, frozen weights) made each
+    projection a ``bmm`` over the weight copied once per slot, 9x slower than eager.
     """
     b, n, d = x.shape
     value, key, keep = context
@@ -157,9 +159,9 @@ def slot_attention(block: AttentionBlock, x: torch.Tensor, pos: torch.Tensor, se
     rows, length = value.shape[:2]
     q = attn.q(block.norm(x) + pos).reshape(rows, 1, h, d // h) * (d // h) ** -0.5  # [B*N, 1, H, Dh]
     scores = torch.cat([(q * attn.k(x + self_pos).reshape(rows, 1, h, d // h)).sum(-1),
-                        (q * attn.k(key).reshape(rows, length, h, d // h)).sum(-1)], 1)  # [B*N, 1+L, H]
+                        (q * attn.k(key.flatten(0, 1)).reshape(rows, length, h, d // h)).sum(-1)], 1)  # [B*N, 1+L, H]
     bias = torch.cat([torch.zeros_like(keep[:, :1], dtype=x.dtype), torch.where(keep, 0.0, MASKED)], 1)
     p = torch.softmax(scores + bias[..., None], dim=1)[..., None]  # [B*N, 1+L, H, 1]
     out = (p[:, 0] * attn.v(x).reshape(rows, h, d // h)
-           + (p[:, 1:] * attn.v(value).reshape(rows, length, h, d // h)).sum(1))
+           + (p[:, 1:] * attn.v(value.flatten(0, 1)).reshape(rows, length, h, d // h)).sum(1))
     return x + attn.out(out.reshape(b, n, d))
