@@ -89,7 +89,8 @@ def write_report(report: dict, out: Path) -> Path:
 def _pytorch_note(report: dict) -> str:
     """Where PyTorch's own best CPU path stands against the runtime, from this run's figures."""
     res, flags = report["results"], report["machine"]["flags"]
-    igt = {b: r["latency_ms"]["IGT"]["p50"] for b, r in res.items() if "error" not in r}
+    ok = {b: r for b, r in res.items() if "error" not in r}
+    igt = {b: r["latency_ms"]["IGT"]["p50"] for b, r in ok.items()}
     if "pytorch-compile-bf16" not in igt or "runtime-fp32" not in igt:
         return ""
     compiled, fp32 = igt["pytorch-compile-bf16"], igt["runtime-fp32"]
@@ -103,7 +104,15 @@ def _pytorch_note(report: dict) -> str:
                 + ("this CPU has no bf16 matrix hardware (no AMX or AVX-512 BF16), so bf16 runs emulated; on "
                    "CPUs with AMX it is PyTorch's fastest CPU path." if not hardware else
                    f"even with {', '.join(hardware)}."))
-    return text + (" The runtime buys no torch on the target, less memory, no compile step and no compiler.")
+    if "runtime-fast" in igt:
+        fast = igt["runtime-fast"]
+        text += (f" The runtime's fast path (int8 + top-K) generates {compiled / fast:.1f}x faster than it."
+                 if fast < compiled else f" It generates {fast / compiled:.1f}x faster than the runtime's fast path.")
+    memory = {b: r["memory_mb"]["peak_rss"] for b, r in ok.items() if "memory_mb" in r}
+    less = [f"{memory['pytorch-compile-bf16'] / memory[b]:.1f}x ({name})" for b, name in
+            (("runtime-fp32", "fp32"), ("runtime-fast", "fast path")) if b in memory and "pytorch-compile-bf16" in memory]
+    return text + (" The runtime buys no torch on the target, " + (f"{' and '.join(less)} less memory than "
+                   "torch.compile's process" if less else "less memory") + ", no compile step and no compiler.")
 
 
 def _sweep_plot(sweeps: dict, out: Path) -> str:

@@ -109,6 +109,12 @@ def test_roofline_and_pytorch_note_follow_the_cpu():
     results["pytorch-compile-bf16"]["latency_ms"]["IGT"]["p50"] = 150.0
     fast = _pytorch_note({"results": results, "machine": {"flags": ["amx_bf16"]}})
     assert fast.startswith("Where PyTorch is ahead") and "2.0x faster" in fast and "amx_bf16" in fast
+    results["runtime-fast"] = {"latency_ms": {"IGT": {"p50": 50.0}}, "memory_mb": {"peak_rss": 200.0}}
+    results["pytorch-compile-bf16"]["memory_mb"] = {"peak_rss": 700.0}
+    both = _pytorch_note({"results": results, "machine": {"flags": ["amx_bf16"]}})
+    assert "fast path (int8 + top-K) generates 3.0x faster than it" in both and "3.5x (fast path) less memory" in both
+    results["runtime-fast"]["latency_ms"]["IGT"]["p50"] = 300.0
+    assert "2.0x faster than the runtime's fast path" in _pytorch_note({"results": results, "machine": {"flags": []}})
 
 
 def test_the_attention_probe_times_kernels_that_agree_with_numpy():
