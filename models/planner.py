@@ -32,6 +32,17 @@ def _unicycle(speed: float, yaw_rate: float, steps: int, dt: float) -> torch.Ten
     return torch.stack([r * torch.sin(yaw_rate * t), r * (1 - torch.cos(yaw_rate * t))], -1).float()
 
 
+def forecast_trajectory(now_xy: torch.Tensor, future_xy: torch.Tensor, steps: int) -> torch.Tensor:
+    """Each agent's forecast positions ``future_xy [B, f, A, 2]`` (one per rollout step, after
+    ``now_xy [B, A, 2]``) continued at the last step's displacement to ``steps`` positions:
+    ``[B, A, steps, 2]``."""
+    f = future_xy.shape[1]
+    path = future_xy.transpose(1, 2)  # [B, A, f, 2]
+    step = path[:, :, -1] - (now_xy if f == 1 else path[:, :, -2])  # [B, A, 2]
+    ahead = torch.arange(1, steps - f + 1, dtype=path.dtype, device=path.device)[:, None]  # [steps - f, 1]
+    return torch.cat([path, path[:, :, -1:] + ahead * step[:, :, None]], 2)
+
+
 def default_motion_anchors(cfg: ModelConfig) -> torch.Tensor:
     """Agent mode anchors ``[K, T, 2]`` in the agent's heading frame, until k-means replaces them."""
     table = [(0.0, 0.0), (3.0, 0.0), (8.0, 0.0), (14.0, 0.0), (6.0, 0.35), (6.0, -0.35)]
@@ -121,15 +132,27 @@ class MotionHead(nn.Module):
         self.cls = mlp(d, 1)
         self.shape = (k, t)
 
-    def forward(self, feature: torch.Tensor, anchor: torch.Tensor):
-        """feature ``[B, A, D]``, anchor ``[B, A, 11]`` -> motion ``[B, A, K, T, 2]`` (ego frame), probabilities ``[B, A, K]``."""
+    def forward(self, feature: torch.Tensor, anchor: torch.Tensor,
+                forecast: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """feature ``[B, A, D]``, anchor ``[B, A, 11]`` -> motion ``[B, A, K, T, 2]`` (ego frame), probabilities ``[B, A, K]``.
+
+        ``forecast``: (trajectories ``[B, A, T, 2]`` in the ego frame, known ``[B, A]``), the
+        motion refiner's: each known agent's own forecast takes the place of its least likely
+        mode (which keeps its score, so the most likely modes are the learned ones).
+        """
         k, t = self.shape
         q = feature[:, :, None] + self.mode_embed(self.anchors.reshape(k, 2 * t))  # [B, A, K, D]
         local = self.anchors + self.reg(q).reshape(*q.shape[:3], t, 2)  # [B, A, K, T, 2]
         s, c = anchor[..., ANCHOR_SIN, None, None], anchor[..., ANCHOR_COS, None, None]  # [B, A, 1, 1]
         x, y = local[..., 0], local[..., 1]
         motion = torch.stack([c * x - s * y, s * x + c * y], -1) + anchor[..., None, None, ANCHOR_XY]
-        return motion, torch.softmax(self.cls(q)[..., 0], dim=-1)
+        score = torch.softmax(self.cls(q)[..., 0], dim=-1)
+        if forecast is not None:
+            trajs, known = forecast
+            least = score.argmin(-1)  # [B, A]
+            take = (least[..., None] == torch.arange(k, device=least.device)) & known[..., None]  # [B, A, K]
+            motion = torch.where(take[..., None, None], trajs[:, :, None], motion)
+        return motion, score
 
 
 class PlanHead(nn.Module):

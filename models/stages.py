@@ -11,11 +11,12 @@ from torch import nn
 
 from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.contracts import CONTRACTS, StageContract
+from sparseworld.runtime.spec import ANCHOR_XY
 
 from .dreamer import SparseDreamer
 from .encoders import InstanceEncoder
 from .layers import FFN, AttentionBlock, FourierEmbed
-from .planner import MotionHead, PlanHead, PlannerCore
+from .planner import MotionHead, PlanHead, PlannerCore, forecast_trajectory
 
 
 def _split(x: torch.Tensor, cfg: ModelConfig):
@@ -98,7 +99,9 @@ class DreamerStep(Stage):
 
 
 class MotionRefiner(Stage):
-    """Motion prediction re-run with the future instances I_1..I_f as temporal context."""
+    """Motion prediction re-run with the future instances I_1..I_f as temporal context; with
+    ``ModelConfig.forecast_mode`` each agent's own forecast of the rollout, continued to the
+    motion horizon, is one of its modes (``MotionHead``)."""
 
     name = "motion_refiner"
 
@@ -112,7 +115,16 @@ class MotionRefiner(Stage):
                 map_mask, ego_feature, ego_status, future_feature, future_mask, future_agent_anchor):
         x = self.core(agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
                       map_mask, ego_feature, ego_status, future_feature, future_agent_anchor, future_mask)
-        return self.motion(x[:, :self.cfg.num_agents], agent_anchor)
+        forecast = self.forecast(agent_anchor, future_agent_anchor, future_mask)
+        return self.motion(x[:, :self.cfg.num_agents], agent_anchor, forecast)
+
+    def forecast(self, agent_anchor, future_agent_anchor, future_mask):
+        """``MotionHead``'s forecast mode: (each agent's forecast continued to the motion horizon,
+        known = the agent is in every future frame), or None without ``ModelConfig.forecast_mode``."""
+        if not self.cfg.forecast_mode:
+            return None
+        return (forecast_trajectory(agent_anchor[..., ANCHOR_XY], future_agent_anchor[..., ANCHOR_XY],
+                                    self.cfg.motion_steps), future_mask[:, :, :self.cfg.num_agents].all(1))
 
 
 class PlanningRefiner(Stage):

@@ -48,6 +48,9 @@ class ModelConfig:
     # (ego motion, edge-cut polylines continued); off in `small`, whose forecast map is better
     # without it on both held-out sets (README, Evaluation)
     map_refine: bool = True
+    # the motion refiner's modes include each agent's own forecast of the rollout (continued at
+    # its last step's displacement), in place of the fixed mode nearest to it (README, Evaluation)
+    forecast_mode: bool = True
 
     def __post_init__(self):
         if self.embed_dims % self.num_heads:

@@ -309,3 +309,42 @@ def test_the_shipped_checkpoint_is_the_small_preset():
     cfg, stages, _ = load_checkpoint(shipped_checkpoint())
     assert cfg == get_config("small") and not cfg.map_refine
     assert stages["dreamer_step"].dreamer.map_reg is None
+
+
+@pytest.mark.parametrize("f", [1, 3])
+def test_forecast_trajectory_continues_the_last_step_against_the_closed_form(f):
+    from sparseworld.models.planner import forecast_trajectory
+    now = torch.tensor([[[1.0, -2.0], [0.0, 0.0]]])  # [B=1, A=2, 2]
+    step = torch.tensor([[[0.5, 0.25], [-1.0, 0.0]]])
+    future = torch.stack([now + (j + 1) * step for j in range(f)], 1)  # [1, f, A, 2]: constant velocity
+    future[:, :f - 1] += 7.0  # only the last step (and the one before it, or now) sets the continuation
+    if f > 1:
+        future[:, -2] = future[:, -1] - step
+    got = forecast_trajectory(now, future, 12)
+    assert got.shape == (1, 2, 12, 2)
+    torch.testing.assert_close(got[:, :, :f], future.transpose(1, 2))
+    want = now[:, :, None] + torch.arange(f + 1, 13.0)[:, None] * step[:, :, None]
+    torch.testing.assert_close(got[:, :, f:], want)
+
+
+def test_forecast_mode_takes_the_least_likely_mode_of_known_agents():
+    from dataclasses import replace
+    cfg = get_config("tiny")
+    torch.manual_seed(0)
+    on = build_stages(cfg)["motion_refiner"]
+    with torch.no_grad():
+        for prm in on.parameters():
+            prm.normal_(0.0, 0.2)
+    off = STAGE_CLASSES["motion_refiner"](replace(cfg, forecast_mode=False))
+    off.load_state_dict(on.state_dict())
+    feeds = example_inputs("motion_refiner", cfg, seed=1)
+    trajs, known = on.forecast(feeds["agent_anchor"], feeds["future_agent_anchor"], feeds["future_mask"])
+    assert known.any() and not known.all()
+    with torch.no_grad():
+        (m_on, s_on), (m_off, s_off) = on(*feeds.values()), off(*feeds.values())
+    assert torch.equal(s_on, s_off)  # scores are the learned modes'
+    least = s_off.argmin(-1)  # [B, A]
+    take = torch.nn.functional.one_hot(least, cfg.motion_modes).bool() & known[..., None]
+    assert torch.equal(m_on[take], trajs[known])
+    assert torch.equal(m_on[~take], m_off[~take])
+    assert not torch.allclose(m_on, m_off)

@@ -502,7 +502,8 @@ def warm_start(stages: dict, stage: int) -> None:
     - stage 3: each refiner starts as the identity on the baseline's features (every residual
       branch's last projection zeroed, the attention and FFN layers otherwise copied from the
       baseline planner) with the baseline's motion / planning head, so that before training
-      the refined motion and plan equal the baseline's, and training refines them.
+      the refined motion and plan equal the baseline's (the motion but for its forecast mode,
+      ``MotionHead``), and training refines them.
     """
     base = stages["baseline_head"]
     if stage == 2:
