@@ -87,30 +87,33 @@ def write_report(report: dict, out: Path) -> Path:
 
 
 def _pytorch_note(report: dict) -> str:
-    """Where PyTorch's own best CPU path stands against the runtime, from this run's figures."""
-    res, flags = report["results"], report["machine"]["flags"]
-    ok = {b: r for b, r in res.items() if "error" not in r}
-    igt = {b: r["latency_ms"]["IGT"]["p50"] for b, r in ok.items()}
-    if "pytorch-compile-bf16" not in igt or "runtime-fp32" not in igt:
+    """Where PyTorch's own best CPU path stands against the runtime, from this run's pair-by-pair
+    ratios (``report["ratios"]``, as the ratio table gives them)."""
+    ratios, compiled = report["ratios"], "pytorch-compile-bf16"
+
+    def ratio(a: str, b: str, part: str = "IGT") -> float | None:
+        r = ratios.get(f"{a} / {b}")
+        return None if r is None else r[part]
+
+    fp32 = ratio("runtime-fp32", compiled)  # above 1: torch.compile + bf16 is faster
+    if fp32 is None:
         return ""
-    compiled, fp32 = igt["pytorch-compile-bf16"], igt["runtime-fp32"]
-    hardware = bf16_hardware(flags)
-    if compiled < fp32:
-        text = (f"Where PyTorch is ahead: torch.compile + bf16 autocast generates {fp32 / compiled:.1f}x faster than "
+    hardware = bf16_hardware(report["machine"]["flags"])
+    if fp32 > 1:
+        text = (f"Where PyTorch is ahead: torch.compile + bf16 autocast generates {fp32:.1f}x faster than "
                 f"the fp32 runtime ({', '.join(hardware) or 'bf16'} kernels; onnxruntime has no bf16 matrix "
                 "kernels on CPU).")
     else:
-        text = (f"torch.compile + bf16 autocast generates {compiled / fp32:.1f}x slower than the fp32 runtime: "
+        text = (f"torch.compile + bf16 autocast generates {1 / fp32:.1f}x slower than the fp32 runtime: "
                 + ("this CPU has no bf16 matrix hardware (no AMX or AVX-512 BF16), so bf16 runs emulated; on "
                    "CPUs with AMX it is PyTorch's fastest CPU path." if not hardware else
                    f"even with {', '.join(hardware)}."))
-    if "runtime-fast" in igt:
-        fast = igt["runtime-fast"]
-        text += (f" The runtime's fast path (int8 + top-K) generates {compiled / fast:.1f}x faster than it."
-                 if fast < compiled else f" It generates {fast / compiled:.1f}x faster than the runtime's fast path.")
-    memory = {b: r["memory_mb"]["peak_rss"] for b, r in ok.items() if "memory_mb" in r}
-    less = [f"{memory['pytorch-compile-bf16'] / memory[b]:.1f}x ({name})" for b, name in
-            (("runtime-fp32", "fp32"), ("runtime-fast", "fast path")) if b in memory and "pytorch-compile-bf16" in memory]
+    fast = ratio(compiled, "runtime-fast")  # above 1: the fast path is faster
+    if fast is not None:
+        text += (f" The runtime's fast path (int8 + top-K) generates {fast:.1f}x faster than it." if fast > 1
+                 else f" It generates {1 / fast:.1f}x faster than the runtime's fast path.")
+    less = [f"{m:.1f}x ({name})" for b, name in (("runtime-fp32", "fp32"), ("runtime-fast", "fast path"))
+            if (m := ratio(compiled, b, "IM")) is not None]
     return text + (" The runtime buys no torch on the target, " + (f"{' and '.join(less)} less memory than "
                    "torch.compile's process" if less else "less memory") + ", no compile step and no compiler.")
 

@@ -90,7 +90,7 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
 def test_roofline_and_pytorch_note_follow_the_cpu():
     """Without bf16 hardware the bf16 probe is an emulation: no percentage of it; the note on
     PyTorch's best path says what this run measured, either way round."""
-    from sparseworld.bench.command import roofline
+    from sparseworld.bench.command import ratios, roofline
     from sparseworld.bench.machine import bf16_hardware
     from sparseworld.bench.report import _pytorch_note
 
@@ -104,17 +104,21 @@ def test_roofline_and_pytorch_note_follow_the_cpu():
     assert row["pytorch-compile-bf16"]["dreamer_step"]["percent_of_peak"] is None
     assert row["runtime-fp32"]["dreamer_step"]["percent_of_peak"] == pytest.approx(50.0)  # 100 of 200 GFLOP/s
     assert roofline(results, flops, None, peaks)["pytorch-compile-bf16"]["dreamer_step"]["percent_of_peak"] > 100
-    slow = _pytorch_note({"results": results, "machine": {"flags": ["avx2"]}})
+    # the note reads the run's pair-by-pair ratios (per-round medians), not the backends' p50s
+    def note(flags, **rounds):
+        for b, r in rounds.items():
+            results[b]["IGT_p50_per_round"], results[b]["memory_mb"] = r, {"peak_rss": 700.0 if "compile" in b else 200.0}
+        return _pytorch_note({"ratios": ratios(results), "machine": {"flags": flags}})
+
+    slow = note(["avx2"], **{"pytorch-compile-bf16": [600.0, 600.0, 600.0], "runtime-fp32": [300.0, 300.0, 300.0]})
     assert "2.0x slower" in slow and "no bf16 matrix hardware" in slow
-    results["pytorch-compile-bf16"]["latency_ms"]["IGT"]["p50"] = 150.0
-    fast = _pytorch_note({"results": results, "machine": {"flags": ["amx_bf16"]}})
+    # per round 2, 1 and 4: the median 2.0x, where the ratio of the medians would say 3.0x
+    fast = note(["amx_bf16"], **{"pytorch-compile-bf16": [150.0, 100.0, 75.0], "runtime-fp32": [300.0, 100.0, 300.0]})
     assert fast.startswith("Where PyTorch is ahead") and "2.0x faster" in fast and "amx_bf16" in fast
-    results["runtime-fast"] = {"latency_ms": {"IGT": {"p50": 50.0}}, "memory_mb": {"peak_rss": 200.0}}
-    results["pytorch-compile-bf16"]["memory_mb"] = {"peak_rss": 700.0}
-    both = _pytorch_note({"results": results, "machine": {"flags": ["amx_bf16"]}})
+    results["runtime-fast"] = {}
+    both = note(["amx_bf16"], **{"pytorch-compile-bf16": [150.0] * 3, "runtime-fast": [50.0] * 3})
     assert "fast path (int8 + top-K) generates 3.0x faster than it" in both and "3.5x (fast path) less memory" in both
-    results["runtime-fast"]["latency_ms"]["IGT"]["p50"] = 300.0
-    assert "2.0x faster than the runtime's fast path" in _pytorch_note({"results": results, "machine": {"flags": []}})
+    assert "2.0x faster than the runtime's fast path" in note([], **{"runtime-fast": [300.0] * 3})
 
 
 def test_the_attention_probe_times_kernels_that_agree_with_numpy():
