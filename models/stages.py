@@ -110,6 +110,9 @@ class MotionRefiner(Stage):
         self.cfg = cfg
         self.core = PlannerCore(cfg, cfg.refiner_layers, cfg.future_steps)
         self.motion = MotionHead(cfg)
+        # training switches it off: winner-take-all fits the learned modes, the forecast (no
+        # weights) joins them at inference (README, Training)
+        self.forecast_mode = cfg.forecast_mode
 
     def forward(self, agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
                 map_mask, ego_feature, ego_status, future_feature, future_mask, future_agent_anchor):
@@ -120,8 +123,8 @@ class MotionRefiner(Stage):
 
     def forecast(self, agent_anchor, future_agent_anchor, future_mask):
         """``MotionHead``'s forecast mode: (each agent's forecast continued to the motion horizon,
-        known = the agent is in every future frame), or None without ``ModelConfig.forecast_mode``."""
-        if not self.cfg.forecast_mode:
+        known = the agent is in every future frame), or None with ``forecast_mode`` off."""
+        if not self.forecast_mode:
             return None
         return (forecast_trajectory(agent_anchor[..., ANCHOR_XY], future_agent_anchor[..., ANCHOR_XY],
                                     self.cfg.motion_steps), future_mask[:, :, :self.cfg.num_agents].all(1))

@@ -257,8 +257,11 @@ def test_the_refiners_train_on_their_own_scenes(cache, tmp_path):
     # the last stage (3) streamed the refiner scenes only; the record keeps them
     assert {Path(k.file).name for k in t.streams.keys} == {NGSIM_SCENE.name}
     assert TrainConfig.from_json(tc.to_json()) == tc
-    _, _, info = load_checkpoint(tmp_path / "m.safetensors")
+    cfg, stages, info = load_checkpoint(tmp_path / "m.safetensors")
     assert info["train_config"]["refiner_data"] == [f"{NGSIM_SCENE}@0"] and info["refiner_sequences"] == 1
+    # the motion refiner trained on its learned modes; the checkpoint gives it its forecast mode back
+    assert not t.stages["motion_refiner"].forecast_mode
+    assert cfg.forecast_mode and stages["motion_refiner"].forecast_mode
     with pytest.raises(SparseWorldError, match="validation scenes are also training scenes"):
         Trainer(_config(cache, refiner_data=(f"{NGSIM_SCENE}@0",), val=(str(NGSIM_SCENE),)),
                 tmp_path / "v.safetensors", threads=1, progress=False)

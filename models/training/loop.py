@@ -566,6 +566,7 @@ class Trainer:
                 self.cfg = cfg
         else:
             self.stages = build_stages(self.cfg, seed=tc.seed)
+        self.stages["motion_refiner"].forecast_mode = False  # trained on its learned modes (MotionRefiner)
         names = [f"{n}.{k}" for n, s in self.stages.items() for k, _ in s.named_parameters()]
         unknown = [f for f in tc.freeze if not any(n.startswith(f) for n in names)]
         if unknown:
