@@ -348,3 +348,22 @@ def test_forecast_mode_takes_the_least_likely_mode_of_known_agents():
     assert torch.equal(m_on[take], trajs[known])
     assert torch.equal(m_on[~take], m_off[~take])
     assert not torch.allclose(m_on, m_off)
+
+
+def test_slot_attention_projects_its_context_as_rows():
+    """Guard of the torch.compile fix (README, Benchmarks): the context's key and value
+    projections take ``[B*N*L, D]`` rows; on the ``[B*N, L, D]`` view inductor (frozen weights)
+    made each a ``bmm`` over the weight copied once per slot."""
+    from sparseworld.models.layers import AttentionBlock, slot_attention, slot_context
+
+    torch.manual_seed(0)
+    b, n, d, length = 1, 5, 16, 3
+    block = AttentionBlock(d, 2)
+    seen = []
+    for lin in (block.attn.k, block.attn.v):
+        lin.register_forward_hook(lambda m, args, out: seen.append(tuple(args[0].shape)))
+    x, pos, self_pos = torch.randn(3, b, n, d)
+    ctx, ctx_pos = torch.randn(2, b, length, n, d)
+    slot_attention(block, x, pos, self_pos, slot_context(ctx, ctx_pos, torch.ones(b, length, n, dtype=torch.bool)))
+    assert seen.count((b * n * length, d)) == 2  # keys and values of the context, as rows
+    assert (b * n, length, d) not in seen
