@@ -103,15 +103,16 @@ def _pytorch_note(report: dict) -> str:
         text = (f"Where PyTorch is ahead: torch.compile + bf16 autocast generates {fp32:.1f}x faster than "
                 f"the fp32 runtime ({', '.join(hardware) or 'bf16'} kernels; onnxruntime has no bf16 matrix "
                 "kernels on CPU).")
-    else:
-        text = (f"torch.compile + bf16 autocast generates {1 / fp32:.1f}x slower than the fp32 runtime: "
+    else:  # each ratio read in the direction it is printed (a median of ratios is not 1 / the reverse's)
+        text = (f"torch.compile + bf16 autocast generates {ratio(compiled, 'runtime-fp32'):.1f}x slower than the "
+                "fp32 runtime: "
                 + ("this CPU has no bf16 matrix hardware (no AMX or AVX-512 BF16), so bf16 runs emulated; on "
                    "CPUs with AMX it is PyTorch's fastest CPU path." if not hardware else
                    f"even with {', '.join(hardware)}."))
     fast = ratio(compiled, "runtime-fast")  # above 1: the fast path is faster
     if fast is not None:
         text += (f" The runtime's fast path (int8 + top-K) generates {fast:.1f}x faster than it." if fast > 1
-                 else f" It generates {1 / fast:.1f}x faster than the runtime's fast path.")
+                 else f" It generates {ratio('runtime-fast', compiled):.1f}x faster than the runtime's fast path.")
     less = [f"{m:.1f}x ({name})" for b, name in (("runtime-fp32", "fp32"), ("runtime-fast", "fast path"))
             if (m := ratio(compiled, b, "IM")) is not None]
     return text + (" The runtime buys no torch on the target, " + (f"{' and '.join(less)} less memory than "

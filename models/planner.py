@@ -138,7 +138,8 @@ class MotionHead(nn.Module):
 
         ``forecast``: (trajectories ``[B, A, T, 2]`` in the ego frame, known ``[B, A]``), the
         motion refiner's: each known agent's own forecast takes the place of its least likely
-        mode (which keeps its score, so the most likely modes are the learned ones).
+        mode (which keeps its score, so the most likely modes are the learned ones; among equally
+        likely modes the last; with one mode, the forecast is the motion).
         """
         k, t = self.shape
         q = feature[:, :, None] + self.mode_embed(self.anchors.reshape(k, 2 * t))  # [B, A, K, D]
@@ -149,7 +150,7 @@ class MotionHead(nn.Module):
         score = torch.softmax(self.cls(q)[..., 0], dim=-1)
         if forecast is not None:
             trajs, known = forecast
-            least = score.argmin(-1)  # [B, A]
+            least = k - 1 - score.flip(-1).argmin(-1)  # [B, A]; ties: the last mode (the most likely is the first)
             take = (least[..., None] == torch.arange(k, device=least.device)) & known[..., None]  # [B, A, K]
             motion = torch.where(take[..., None, None], trajs[:, :, None], motion)
         return motion, score

@@ -118,16 +118,17 @@ class MotionRefiner(Stage):
                 map_mask, ego_feature, ego_status, future_feature, future_mask, future_agent_anchor):
         x = self.core(agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
                       map_mask, ego_feature, ego_status, future_feature, future_agent_anchor, future_mask)
-        forecast = self.forecast(agent_anchor, future_agent_anchor, future_mask)
+        forecast = self.forecast(agent_anchor, agent_mask, future_agent_anchor, future_mask)
         return self.motion(x[:, :self.cfg.num_agents], agent_anchor, forecast)
 
-    def forecast(self, agent_anchor, future_agent_anchor, future_mask):
+    def forecast(self, agent_anchor, agent_mask, future_agent_anchor, future_mask):
         """``MotionHead``'s forecast mode: (each agent's forecast continued to the motion horizon,
-        known = the agent is in every future frame), or None with ``forecast_mode`` off."""
+        known = the agent is here now and in every future frame), or None with ``forecast_mode`` off."""
         if not self.forecast_mode:
             return None
+        a = self.cfg.num_agents
         return (forecast_trajectory(agent_anchor[..., ANCHOR_XY], future_agent_anchor[..., ANCHOR_XY],
-                                    self.cfg.motion_steps), future_mask[:, :, :self.cfg.num_agents].all(1))
+                                    self.cfg.motion_steps), agent_mask & future_mask[:, :, :a].all(1))
 
 
 class PlanningRefiner(Stage):

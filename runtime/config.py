@@ -49,7 +49,7 @@ class ModelConfig:
     # without it on both held-out sets (README, Evaluation)
     map_refine: bool = True
     # the motion refiner's modes include each agent's own forecast of the rollout (continued at
-    # its last step's displacement), in place of the fixed mode nearest to it (README, Evaluation)
+    # its last step's displacement), in place of its least likely mode (README, Evaluation)
     forecast_mode: bool = True
 
     def __post_init__(self):
@@ -58,6 +58,9 @@ class ModelConfig:
                                    f"num_heads {self.num_heads}")
         if self.future_steps > FORECAST_STEPS * 2 or self.future_steps < 1:
             raise SparseWorldError(f"config {self.name}: future_steps must be in [1, {FORECAST_STEPS * 2}]")
+        if self.motion_steps < self.future_steps:
+            raise SparseWorldError(f"config {self.name}: motion_steps ({self.motion_steps}) must be at least "
+                                   f"future_steps ({self.future_steps})")
         if min(self.topk_agents, self.topk_map, self.cache_frames) < 1:
             raise SparseWorldError(f"config {self.name}: topk_agents, topk_map and cache_frames must be >= 1")
 

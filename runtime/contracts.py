@@ -137,10 +137,10 @@ def _plan_outputs(what: str) -> tuple[TensorSpec, ...]:
     )
 
 
-def _motion_outputs(what: str) -> tuple[TensorSpec, ...]:
+def _motion_outputs(what: str, note: str = "") -> tuple[TensorSpec, ...]:
     return (
-        _t("motion", "B A K T 2".split(), "float32", f"{what} agent motion: future centres every 0.5 s per mode",
-           "ego(t)"),
+        _t("motion", "B A K T 2".split(), "float32", f"{what} agent motion: future centres every 0.5 s per mode"
+           + note, "ego(t)"),
         _t("motion_score", "B A K".split(), "float32", f"{what} motion mode probabilities"),
     )
 
@@ -186,7 +186,8 @@ CONTRACTS: dict[str, StageContract] = {
         _instances("ego(t)", "current", features=True) + (_STATUS,) + _FUTURE + (
             _t("future_agent_anchor", "B f A AD".split(), "float32", "predicted agent anchors of the f rollout "
                "steps, carried into the current ego frame on the host", "ego(t)"),),
-        _motion_outputs("refined")),
+        _motion_outputs("refined", "; with ModelConfig.forecast_mode an agent's least likely mode is its own "
+                        "forecast of the rollout (the mode's probability is the learned mode's it replaced)")),
     "planning_refiner": StageContract(
         "planning_refiner", "the ego feature cross-attends the future instances, then the planning head",
         (_t("ego_feature", "B D".split(), "float32", "current ego feature (baseline head)"), _STATUS, _COMMAND)

@@ -329,6 +329,9 @@ def test_forecast_trajectory_continues_the_last_step_against_the_closed_form(f):
 
 def test_forecast_mode_takes_the_least_likely_mode_of_known_agents():
     from dataclasses import replace
+
+    from sparseworld.models.layers import zero_init
+    from sparseworld.models.planner import forecast_trajectory
     cfg = get_config("tiny")
     torch.manual_seed(0)
     on = build_stages(cfg)["motion_refiner"]
@@ -338,16 +341,22 @@ def test_forecast_mode_takes_the_least_likely_mode_of_known_agents():
     off = STAGE_CLASSES["motion_refiner"](replace(cfg, forecast_mode=False))
     off.load_state_dict(on.state_dict())
     feeds = example_inputs("motion_refiner", cfg, seed=1)
-    trajs, known = on.forecast(feeds["agent_anchor"], feeds["future_agent_anchor"], feeds["future_mask"])
+    # what the mode should hold, from the inputs: the agents' x, y now and in the f frames; known:
+    # occupied now and in every future frame
+    trajs = forecast_trajectory(feeds["agent_anchor"][..., :2], feeds["future_agent_anchor"][..., :2], cfg.motion_steps)
+    known = feeds["agent_mask"] & feeds["future_mask"][:, :, :cfg.num_agents].all(1)
     assert known.any() and not known.all()
     with torch.no_grad():
-        (m_on, s_on), (m_off, s_off) = on(*feeds.values()), off(*feeds.values())
+        (m_on, s_on), (m_off, s_off) = on(**feeds), off(**feeds)
     assert torch.equal(s_on, s_off)  # scores are the learned modes'
-    least = s_off.argmin(-1)  # [B, A]
-    take = torch.nn.functional.one_hot(least, cfg.motion_modes).bool() & known[..., None]
+    take = torch.nn.functional.one_hot(s_off.argmin(-1), cfg.motion_modes).bool() & known[..., None]
     assert torch.equal(m_on[take], trajs[known])
     assert torch.equal(m_on[~take], m_off[~take])
-    assert not torch.allclose(m_on, m_off)
+    # equally likely modes (a silent score head): the forecast takes the last, the first stays the most likely
+    with torch.no_grad():
+        zero_init(on.motion.cls[-1])
+        m_tie, s_tie = on(**feeds)
+    assert torch.equal(m_tie[:, :, -1][known], trajs[known]) and s_tie.argmax(-1).eq(0).all()
 
 
 def test_slot_attention_projects_its_context_as_rows():
@@ -367,3 +376,17 @@ def test_slot_attention_projects_its_context_as_rows():
     slot_attention(block, x, pos, self_pos, slot_context(ctx, ctx_pos, torch.ones(b, length, n, dtype=torch.bool)))
     assert seen.count((b * n * length, d)) == 2  # keys and values of the context, as rows
     assert (b * n, length, d) not in seen
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"num_heads": 5}, "embed_dims 32 not divisible by num_heads 5"),
+    ({"future_steps": 9}, r"future_steps must be in \[1, 8\]"),
+    ({"future_steps": 3, "motion_steps": 2}, r"motion_steps \(2\) must be at least future_steps \(3\)"),
+    ({"topk_map": 0}, "topk_agents, topk_map and cache_frames must be >= 1"),
+])
+def test_model_config_names_what_is_wrong(change, message):
+    from dataclasses import replace
+
+    from sparseworld.runtime.errors import SparseWorldError
+    with pytest.raises(SparseWorldError, match=message):
+        replace(get_config("tiny"), **change)

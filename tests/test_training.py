@@ -328,7 +328,8 @@ def test_warm_start_makes_the_refiners_equal_the_baseline_heads():
     with torch.no_grad():
         before = stages["motion_refiner"](**mi)[1]  # mode scores (untrained trajectories are the anchors)
         # the base head's motion, with the refiner's forecast mode in its least likely mode
-        forecast = stages["motion_refiner"].forecast(mi["agent_anchor"], mi["future_agent_anchor"], mi["future_mask"])
+        forecast = stages["motion_refiner"].forecast(mi["agent_anchor"], mi["agent_mask"], mi["future_agent_anchor"],
+                                                     mi["future_mask"])
         assert forecast[1].any()
         want_motion = base.motion(mi["agent_feature"], mi["agent_anchor"], forecast)
         want_plan = base.plan(pi["ego_feature"], pi["ego_status"], pi["command"])
