@@ -18,6 +18,7 @@ from typing import Callable
 import onnx
 
 from sparseworld.models.runner import TorchRunner
+from sparseworld.paths import export_source_digest
 from sparseworld.models.stages import STAGE_CLASSES, Stage
 from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.manifest import (FAST_STAGES, FORMAT, FORMAT_VERSION, MANIFEST, check_manifest, interface,
@@ -40,7 +41,7 @@ class ExportResult:
 
 
 def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
+    out = {"python": platform.python_version(), "sparseworld_source": export_source_digest()}
     for pkg in ("sparseworld", "torch", "onnx", "onnxruntime", "onnxscript", "numpy"):
         try:
             out[pkg] = version(pkg)

@@ -1,7 +1,7 @@
 """``sparseworld demo``: the main job on a fresh clone.
 
 Shipped checkpoint -> export into a cache folder (reused while its manifest names the same
-checkpoint hash and package version) -> run on the shipped nuScenes-mini scenes -> summary
+checkpoint hash, package version and export source code) -> run on the shipped nuScenes-mini scenes -> summary
 (per-stage latency, ATS choices, collisions avoided) and the paths of the pictures.
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from sparseworld import __version__
-from sparseworld.paths import cache_dir, shipped_checkpoint, shipped_scenes
+from sparseworld.paths import cache_dir, export_source_digest, shipped_checkpoint, shipped_scenes
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,22 +29,32 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def cached_artifacts(checkpoint: Path | None, log=lambda s: print(s, file=sys.stderr)) -> Path:
-    """Export ``checkpoint`` (None: the small config with seeded random weights) into the cache,
-    unless an export of the same weights and package version is there."""
+def reusable(folder: Path, digest: str | None) -> bool:
+    """Does ``folder`` hold a valid export of the weights ``digest`` (None: seeded random weights)
+    by this package version and export source code?"""
     from sparseworld.runtime.errors import SparseWorldError
-    from sparseworld.runtime.manifest import MANIFEST, load_manifest, sha256_file
-
-    digest = sha256_file(checkpoint) if checkpoint else None
-    folder = cache_dir() / (f"artifacts-{digest[:16]}" if digest else "artifacts-small-random-init-0")
+    from sparseworld.runtime.manifest import load_manifest
     try:
         m = load_manifest(folder)
         same = m.data["weights"].get("sha256") == digest if digest else m.data["weights"].get("random_init") == 0
-        if same and m.data["versions"].get("sparseworld") == __version__:
-            log(f"reusing the export in {folder}")
-            return folder
+        versions = m.data["versions"]
+        return (same and versions.get("sparseworld") == __version__
+                and versions.get("sparseworld_source") == export_source_digest())
     except (SparseWorldError, KeyError, json.JSONDecodeError):
-        pass
+        return False
+
+
+def cached_artifacts(checkpoint: Path | None, log=lambda s: print(s, file=sys.stderr)) -> Path:
+    """Export ``checkpoint`` (None: the small config with seeded random weights) into the cache,
+    unless :func:`reusable` finds an export of it there."""
+    from sparseworld.runtime.errors import SparseWorldError
+    from sparseworld.runtime.manifest import MANIFEST, sha256_file
+
+    digest = sha256_file(checkpoint) if checkpoint else None
+    folder = cache_dir() / (f"artifacts-{digest[:16]}" if digest else "artifacts-small-random-init-0")
+    if reusable(folder, digest):
+        log(f"reusing the export in {folder}")
+        return folder
     from sparseworld.cmd_export import load_stages
     from sparseworld.export.artifacts import export_artifacts
 

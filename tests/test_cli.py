@@ -85,3 +85,18 @@ def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_pa
     assert f"warning: {dropped} agents and 0 map elements in range did not fit the model's slots" in captured.err
     assert "39 frames of 1 scenes; ATS chose" in captured.out
     assert (out / "scene-0061.gif").read_bytes()[:3] == b"GIF" and len(list(out.glob("*.png"))) == 2
+
+
+def test_the_demo_reuses_a_cached_export_only_from_the_same_code(tiny_artifacts, tmp_path):
+    # same weights and package version but other model or export code (the forecast mode, say):
+    # the cached graphs are stale and are exported again
+    from sparseworld.cmd_demo import reusable
+    from sparseworld.paths import export_source_digest
+    folder = tmp_path / "artifacts-small-random-init-0"
+    shutil.copytree(tiny_artifacts[0], folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["versions"]["sparseworld_source"] == export_source_digest()
+    assert reusable(folder, None) and not reusable(folder, "0" * 64)  # other weights
+    manifest["versions"]["sparseworld_source"] = "0" * 64
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    assert not reusable(folder, None)
