@@ -18,8 +18,8 @@ from typing import Callable
 import onnx
 
 from sparseworld.models.runner import TorchRunner
-from sparseworld.paths import export_source_digest
 from sparseworld.models.stages import STAGE_CLASSES, Stage
+from sparseworld.paths import export_source_digest
 from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.manifest import (FAST_STAGES, FORMAT, FORMAT_VERSION, MANIFEST, check_manifest, interface,
                                           sha256_file)

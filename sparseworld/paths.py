@@ -35,13 +35,12 @@ def export_source_digest() -> str:
     """sha256 of the code an export is made from: every module of ``sparseworld.models`` and
     ``sparseworld.export`` and the runtime's contracts, config and spec (found without importing
     them). An export made by other code, under the same package version, is stale."""
-    def folder(package: str) -> Path:
-        return Path(importlib.util.find_spec(package).submodule_search_locations[0])
-
-    files = [(p, f) for p in ("sparseworld.models", "sparseworld.export") for f in sorted(folder(p).rglob("*.py"))]
-    files += [("sparseworld.runtime", folder("sparseworld.runtime") / n) for n in ("contracts.py", "config.py", "spec.py")]
+    roots = {p: Path(importlib.util.find_spec(p).submodule_search_locations[0])
+             for p in ("sparseworld.models", "sparseworld.export", "sparseworld.runtime")}
+    files = [(p, f) for p in ("sparseworld.models", "sparseworld.export") for f in sorted(roots[p].rglob("*.py"))]
+    files += [("sparseworld.runtime", roots["sparseworld.runtime"] / n) for n in ("contracts.py", "config.py", "spec.py")]
     h = hashlib.sha256()
     for package, f in files:
-        h.update(f"{package}/{f.relative_to(folder(package)).as_posix()}\n".encode())
+        h.update(f"{package}/{f.relative_to(roots[package]).as_posix()}\n".encode())
         h.update(f.read_bytes())
     return h.hexdigest()

@@ -332,6 +332,7 @@ def test_forecast_mode_takes_the_least_likely_mode_of_known_agents():
 
     from sparseworld.models.layers import zero_init
     from sparseworld.models.planner import forecast_trajectory
+    from sparseworld.runtime.spec import ANCHOR_XY
     cfg = get_config("tiny")
     torch.manual_seed(0)
     on = build_stages(cfg)["motion_refiner"]
@@ -343,7 +344,8 @@ def test_forecast_mode_takes_the_least_likely_mode_of_known_agents():
     feeds = example_inputs("motion_refiner", cfg, seed=1)
     # what the mode should hold, from the inputs: the agents' x, y now and in the f frames; known:
     # occupied now and in every future frame
-    trajs = forecast_trajectory(feeds["agent_anchor"][..., :2], feeds["future_agent_anchor"][..., :2], cfg.motion_steps)
+    trajs = forecast_trajectory(feeds["agent_anchor"][..., ANCHOR_XY], feeds["future_agent_anchor"][..., ANCHOR_XY],
+                                cfg.motion_steps)
     known = feeds["agent_mask"] & feeds["future_mask"][:, :, :cfg.num_agents].all(1)
     assert known.any() and not known.all()
     with torch.no_grad():
