@@ -110,21 +110,22 @@ class MotionRefiner(Stage):
         self.cfg = cfg
         self.core = PlannerCore(cfg, cfg.refiner_layers, cfg.future_steps)
         self.motion = MotionHead(cfg)
-        # training switches it off: winner-take-all fits the learned modes, the forecast (no
-        # weights) joins them at inference (README, Training)
-        self.forecast_mode = cfg.forecast_mode
 
     def forward(self, agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
-                map_mask, ego_feature, ego_status, future_feature, future_mask, future_agent_anchor):
+                map_mask, ego_feature, ego_status, future_feature, future_mask, future_agent_anchor, *,
+                learned_only: bool = False):
+        """``learned_only``: the learned modes alone, without the forecast mode (what training fits:
+        winner-take-all over them; the forecast, which has no weights, joins them at inference;
+        README, Training)."""
         x = self.core(agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
                       map_mask, ego_feature, ego_status, future_feature, future_agent_anchor, future_mask)
-        forecast = self.forecast(agent_anchor, agent_mask, future_agent_anchor, future_mask)
+        forecast = None if learned_only else self.forecast(agent_anchor, agent_mask, future_agent_anchor, future_mask)
         return self.motion(x[:, :self.cfg.num_agents], agent_anchor, forecast)
 
     def forecast(self, agent_anchor, agent_mask, future_agent_anchor, future_mask):
         """``MotionHead``'s forecast mode: (each agent's forecast continued to the motion horizon,
-        known = the agent is here now and in every future frame), or None with ``forecast_mode`` off."""
-        if not self.forecast_mode:
+        known = the agent is here now and in every future frame), or None with ``ModelConfig.forecast_mode`` off."""
+        if not self.cfg.forecast_mode:
             return None
         a = self.cfg.num_agents
         return (forecast_trajectory(agent_anchor[..., ANCHOR_XY], future_agent_anchor[..., ANCHOR_XY],

@@ -119,7 +119,9 @@ def test_map_gia_continues_edge_cut_polylines_into_the_next_patch():
 
 @pytest.mark.parametrize("stage", list(CONTRACTS))
 def test_forward_signature_is_the_contract(stage):
-    params = list(inspect.signature(STAGE_CLASSES[stage].forward).parameters)[1:]
+    # the positional parameters, which export feeds; keyword-only ones (training's options) are not inputs
+    params = [n for n, p in inspect.signature(STAGE_CLASSES[stage].forward).parameters.items()
+              if p.kind is inspect.Parameter.POSITIONAL_OR_KEYWORD][1:]
     assert tuple(params) == CONTRACTS[stage].input_names
 
 

@@ -253,15 +253,18 @@ def test_the_refiners_train_on_their_own_scenes(cache, tmp_path):
     from sparseworld.runtime.errors import SparseWorldError
     tc = _config(cache, data=(f"{NUSCENES_0061}@0",), refiner_data=(f"{NGSIM_SCENE}@0",), steps=(2, 2, 2))
     t = Trainer(tc, tmp_path / "m.safetensors", threads=1, progress=False)
+    head, seen = t.stages["motion_refiner"].motion, []
+    fit = head.forward
+    head.forward = lambda feature, anchor, forecast=None: (seen.append(forecast), fit(feature, anchor, forecast))[1]
     t.run()
+    # the motion refiner trained on its learned modes alone: its head never saw the forecast mode
+    assert t.cfg.forecast_mode and seen and all(f is None for f in seen)
     # the last stage (3) streamed the refiner scenes only; the record keeps them
     assert {Path(k.file).name for k in t.streams.keys} == {NGSIM_SCENE.name}
     assert TrainConfig.from_json(tc.to_json()) == tc
     cfg, stages, info = load_checkpoint(tmp_path / "m.safetensors")
     assert info["train_config"]["refiner_data"] == [f"{NGSIM_SCENE}@0"] and info["refiner_sequences"] == 1
-    # the motion refiner trained on its learned modes; the checkpoint gives it its forecast mode back
-    assert not t.stages["motion_refiner"].forecast_mode
-    assert cfg.forecast_mode and stages["motion_refiner"].forecast_mode
+    assert cfg.forecast_mode  # at inference the forecast mode joins the learned ones
     with pytest.raises(SparseWorldError, match="validation scenes are also training scenes"):
         Trainer(_config(cache, refiner_data=(f"{NGSIM_SCENE}@0",), val=(str(NGSIM_SCENE),)),
                 tmp_path / "v.safetensors", threads=1, progress=False)

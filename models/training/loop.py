@@ -451,7 +451,8 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
     cur = {**{k: batch[k] for k in INPUT_FIELDS}, "agent_feature": base["planner_agent_feature"],
            "map_feature": base["planner_map_feature"], "ego_feature": base["planner_ego_feature"]}
     feeds = {**cur, **ctx}
-    motion = dict(zip(mr.contract.output_names, mr(*[feeds[k] for k in mr.contract.input_names])))
+    # the learned modes alone: winner-take-all with the forecast mode among them did worse (run14)
+    motion = dict(zip(mr.contract.output_names, mr(*[feeds[k] for k in mr.contract.input_names], learned_only=True)))
     plan = dict(zip(pr.contract.output_names, pr(*[feeds[k] for k in pr.contract.input_names])))
     agent_ok = batch["agent_mask"] & (batch["track_id"] >= 0)
     logs["motion_reg"], logs["motion_cls"] = L.motion_loss(motion["motion"], motion["motion_score"],
@@ -566,7 +567,6 @@ class Trainer:
                 self.cfg = cfg
         else:
             self.stages = build_stages(self.cfg, seed=tc.seed)
-        self.stages["motion_refiner"].forecast_mode = False  # trained on its learned modes (MotionRefiner)
         names = [f"{n}.{k}" for n, s in self.stages.items() for k, _ in s.named_parameters()]
         unknown = [f for f in tc.freeze if not any(n.startswith(f) for n in names)]
         if unknown:
