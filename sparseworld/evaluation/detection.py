@@ -25,7 +25,7 @@ from sparseworld.runtime.predictions import decode_boxes
 from sparseworld.runtime.spec import AGENT_CLASSES
 
 from .matching import average_precision, greedy_match, pr_curve, ranked_confidence, tp_error
-from .store import FrameStore
+from .store import FrameStore, ranked_by_class
 
 DETECTION_CLASSES = ("VEHICLE", "PEDESTRIAN", "CYCLIST", "TRAFFIC_CONE", "TRAFFIC_BARRIER")
 # nuScenes class_range (m from the ego) of car, pedestrian, bicycle, traffic_cone, barrier.
@@ -106,14 +106,7 @@ class DetectionAccumulator:
         npos_all, (cls, score, tp, err) = self.store.gather(frames)
         k_tp = DIST_THRESHOLDS.index(TP_THRESHOLD)
         out: dict = {"num_gt": {}, "num_pred": {}, "AP": {}, "class_errors": {}, "skipped": []}
-        for c, name in enumerate(DETECTION_CLASSES):
-            npos = int(npos_all[c])
-            sel = np.flatnonzero(cls == c)
-            out["num_gt"][name], out["num_pred"][name] = npos, len(sel)
-            if npos == 0:
-                out["skipped"].append(name)
-                continue
-            o = sel[np.argsort(-score[sel], kind="stable")]
+        for name, o, npos in ranked_by_class(DETECTION_CLASSES, npos_all, cls, score, out):
             conf = ranked_confidence(score[o])
             out["AP"][name] = {str(th): average_precision(pr_curve(tp[o, k], conf, npos)[0])
                                for k, th in enumerate(DIST_THRESHOLDS)}

@@ -17,7 +17,7 @@ import numpy as np
 from sparseworld.runtime.frames import MapSet
 from sparseworld.runtime.spec import MAP_CLASSES
 
-from .store import FrameStore
+from .store import FrameStore, ranked_by_class
 
 CHAMFER_THRESHOLDS = (0.5, 1.0, 1.5)
 
@@ -77,14 +77,7 @@ class MapAccumulator:
         """AP per class and mAP; ``frames``: score these frames instead of all (``FrameStore.gather``)."""
         npos_all, (cls, score, tp) = self.store.gather(frames)
         out: dict = {"num_gt": {}, "num_pred": {}, "AP": {}, "skipped": []}
-        for c, name in enumerate(MAP_CLASSES):
-            npos = int(npos_all[c])
-            sel = np.flatnonzero(cls == c)
-            out["num_gt"][name], out["num_pred"][name] = npos, len(sel)
-            if npos == 0:
-                out["skipped"].append(name)
-                continue
-            o = sel[np.argsort(-score[sel], kind="stable")]
+        for name, o, npos in ranked_by_class(MAP_CLASSES, npos_all, cls, score, out):
             per = {str(th): area_ap(tp[o, k], npos) for k, th in enumerate(CHAMFER_THRESHOLDS)}
             out["AP"][name] = {**per, "mean": float(np.mean(list(per.values())))}
         out["mAP"] = float(np.mean([ap["mean"] for ap in out["AP"].values()])) if out["AP"] else None

@@ -7,7 +7,7 @@ its interval (``bootstrap.py``).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -30,3 +30,17 @@ class FrameStore:
         chosen = self._frames if frames is None else [self._frames[i] for i in frames]
         counts = sum((c for c, _ in chosen), np.zeros(self._counts, np.int64))
         return counts, [np.concatenate([e] + [r[k] for _, r in chosen]) for k, e in enumerate(self._empty)]
+
+
+def ranked_by_class(classes: Sequence[str], npos: np.ndarray, cls: np.ndarray, score: np.ndarray,
+                    out: dict) -> Iterator[tuple[str, np.ndarray, int]]:
+    """For each class with ground truth: (name, its predictions' rows by descending score, its
+    ground-truth count); records every class's counts in ``out["num_gt"]`` and ``out["num_pred"]``
+    and the classes without ground truth in ``out["skipped"]``."""
+    for c, name in enumerate(classes):
+        sel = np.flatnonzero(cls == c)
+        out["num_gt"][name], out["num_pred"][name] = int(npos[c]), len(sel)
+        if npos[c] == 0:
+            out["skipped"].append(name)
+            continue
+        yield name, sel[np.argsort(-score[sel], kind="stable")], int(npos[c])
