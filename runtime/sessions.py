@@ -30,6 +30,10 @@ def _register_shared_arena() -> None:
 def session_options(threads: int | None = None, arena: str = "shared") -> ort.SessionOptions:
     """Sequential execution, full graph optimisation, ``threads`` intra-op threads (None: all cores).
 
+    Sequential because the stages' independent branches are small: onnxruntime's parallel
+    mode (2 inter-op threads, 1 or 2 intra-op) ran the fast path's dreamer in 55 and 106 ms
+    against 42 ms sequential on the 2-core EPYC of the README's benchmarks (one probe).
+
     ``arena`` (one of ``ARENA_MODES``): where intermediate tensors live. Measured on the paper
     config (``sparseworld bench``: runtime-fp32, -no-arena and -arena): one arena shared by the
     stages has the lowest peak memory at the same latency (within noise); malloc per tensor leaves the freed
