@@ -32,7 +32,8 @@ def session_options(threads: int | None = None, arena: str = "shared") -> ort.Se
 
     Sequential because the stages' independent branches are small: onnxruntime's parallel
     mode (2 inter-op threads, 1 or 2 intra-op) ran the fast path's dreamer in 55 and 106 ms
-    against 42 ms sequential on the 2-core EPYC of the README's benchmarks (one probe).
+    respectively against 42 ms sequential (one /tmp probe, not in ``bench.json``, on the
+    2-core AVX-512 EPYC of the README's benchmarks).
 
     ``arena`` (one of ``ARENA_MODES``): where intermediate tensors live. Measured on the paper
     config (``sparseworld bench``: runtime-fp32, -no-arena and -arena): one arena shared by the

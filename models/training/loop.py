@@ -11,7 +11,9 @@ Stages (each with its own AdamW, warm-up and cosine decay, gradient clipping):
    the forecast losses at every step, plus the FMP's plan and motion against the recorded
    futures seen from its predicted ego frame.
 3. **refiners** (``motion_refiner`` + ``planning_refiner``), the world model frozen: the
-   motion loss (on the refiner's learned modes: its forecast mode is off in training), the planning loss and the Safety-Critical Loss on the selected plan. They
+   motion loss (on the refiner's learned modes alone, ``learned_only=True``: the forecast mode
+   joins them at inference), the planning loss and the Safety-Critical Loss on the selected
+   plan. They
    may train on their own scenes (``TrainConfig.refiner_data``): a refiner learns to correct
    the baseline head's errors, and on the scenes that head was trained on those errors are
    smaller than on new ones (stacking on held-out data).

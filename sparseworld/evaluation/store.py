@@ -3,7 +3,7 @@
 Each frame adds count vectors (summed over frames: ground truths per class, ...) and rows
 (concatenated: one per detection). ``gather(frames)`` returns both for the frames given, in
 the order added, repeats allowed: all frames for the metric itself, a bootstrap resample for
-its interval (``bootstrap.py``).
+its interval (``bootstrap.py``). ``ranked_by_class`` walks the gathered rows class by class.
 """
 from __future__ import annotations
 
@@ -35,8 +35,9 @@ class FrameStore:
 def ranked_by_class(classes: Sequence[str], npos: np.ndarray, cls: np.ndarray, score: np.ndarray,
                     out: dict) -> Iterator[tuple[str, np.ndarray, int]]:
     """For each class with ground truth: (name, its predictions' rows by descending score, its
-    ground-truth count); records every class's counts in ``out["num_gt"]`` and ``out["num_pred"]``
-    and the classes without ground truth in ``out["skipped"]``."""
+    ground-truth count), the AP loop of ``detection.py`` and ``mapping.py``. As the iteration
+    proceeds it records every class's counts in ``out["num_gt"]`` and ``out["num_pred"]`` and
+    the classes without ground truth in ``out["skipped"]``, so ``out`` is complete once it ends."""
     for c, name in enumerate(classes):
         sel = np.flatnonzero(cls == c)
         out["num_gt"][name], out["num_pred"][name] = int(npos[c]), len(sel)
