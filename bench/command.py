@@ -49,6 +49,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="the timed frames come in this many rounds, every backend taking its turn in each "
                         "(the order rotating); IGT ratios are medians over the rounds' ratios (default 4)")
     p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
+    p.add_argument("--memory-runs", type=int, default=3,
+                   help="IM is the median peak of this many processes per backend: the timed one, then the "
+                        "others one at a time, each running the same warm-up and frames (a process's peak "
+                        "moves by tens of MB from run to run; default 3, 1: the timed process alone)")
     p.add_argument("--no-sweeps", action="store_true", help="skip the scaling sweeps")
     p.add_argument("--scene", type=Path, default=None, help="scene whose frames are used (default scene-0061)")
     p.add_argument("--soak", type=int, default=None, metavar="N", help="instead: stream N frames through one runtime")
@@ -60,8 +64,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 class _Worker:
     """One backend's process (``bench/worker.py``), loaded and waiting for its turns."""
 
-    def __init__(self, backend: str, artifacts: Path, scene: Path, args, out: Path):
-        self.backend, self.target, self.log = backend, out / f"raw_{backend}.json", out / f"raw_{backend}.log"
+    def __init__(self, backend: str, artifacts: Path, scene: Path, args, out: Path, tag: str = ""):
+        """``tag``: names a further process of the same backend (its raw files ``raw_BACKEND.TAG.*``)."""
+        name = f"raw_{backend}" + (f".{tag}" if tag else "")
+        self.backend, self.target, self.log = backend, out / f"{name}.json", out / f"{name}.log"
         cmd = [sys.executable, "-m", "sparseworld.bench.worker", "--backend", backend, "--artifacts", str(artifacts),
                "--scene", str(scene), "--warmup", str(args.warmup), "--threads", str(args.threads),
                "--out", str(self.target)]
@@ -125,8 +131,24 @@ def measure_interleaved(workers: list[_Worker], frames: int, rounds: int) -> Non
         print(f"[bench] round {r + 1}/{rounds} done", file=sys.stderr)
 
 
-def summarise(raw: dict) -> dict:
-    """Latency statistics per part (ms) and memory (MB) of one backend's raw run."""
+def memory_runs(backends: list[str], artifacts: dict[str, Path], scene: Path, args) -> dict[str, list[float]]:
+    """Peak RSS (MB) of ``args.memory_runs - 1`` more processes per backend, one process at a time,
+    each running the warm-up and ``args.frames`` frames as the timed one did (a failed one is left out)."""
+    peaks: dict[str, list[float]] = {b: [] for b in backends}
+    for i in range(1, args.memory_runs):
+        for b in backends:
+            w = _Worker(b, artifacts[b], scene, args, args.out, tag=f"mem{i}")
+            w.turn(args.frames)
+            raw = w.finish()
+            if "error" not in raw:
+                peaks[b].append(raw["peak_rss_mb"])
+        print(f"[bench] memory run {i + 1}/{args.memory_runs} done", file=sys.stderr)
+    return peaks
+
+
+def summarise(raw: dict, more_peaks: list[float] = ()) -> dict:
+    """Latency statistics per part (ms) and memory (MB) of one backend's raw run; IM (``peak_rss``)
+    the median over its process and the ``more_peaks`` of further processes (``peak_rss_runs``)."""
     if "error" in raw:
         return raw
     t = raw["timings_ms"]
@@ -141,15 +163,15 @@ def summarise(raw: dict) -> dict:
     igt_rounds = [float(np.median([x["rollout"] for x in t if x["round"] == r])) for r in range(raw["rounds"])]
     return {"backend": raw["backend"], "label": BACKENDS[raw["backend"]].label, "threads": raw["threads"],
             "latency_ms": {k: stats(v) for k, v in part.items()}, "IGT_p50_per_round": igt_rounds,
-            "memory_mb": {"peak_rss": raw["peak_rss_mb"], "after_load": raw["rss_loaded_mb"],
-                          "at_start": raw["rss_start_mb"]},
+            "memory_mb": {"peak_rss": float(np.median(runs := [raw["peak_rss_mb"], *more_peaks])),
+                          "peak_rss_runs": runs, "after_load": raw["rss_loaded_mb"], "at_start": raw["rss_start_mb"]},
             "first_frame_ms": raw.get("first_frame_ms"), "load_seconds": raw.get("load_seconds")}
 
 
 def ratios(results: dict) -> dict:
     """IGT and IM ratios of every measured pair (row / column) inside this run: IGT the median
     over the rounds of the ratio of the two backends' medians in that round (``IGT_per_round``),
-    IM the ratio of peak memories."""
+    IM the ratio of their IMs (median peak memories)."""
     ok = {k: v for k, v in results.items() if "error" not in v}
     out = {}
     for a, ra in ok.items():
@@ -164,6 +186,8 @@ def ratios(results: dict) -> dict:
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.rounds <= args.frames:
         raise SparseWorldError(f"--rounds must be between 1 and --frames ({args.frames}), got {args.rounds}")
+    if args.memory_runs < 1:
+        raise SparseWorldError(f"--memory-runs must be at least 1, got {args.memory_runs}")
     args.out.mkdir(parents=True, exist_ok=True)
     scene = args.scene or default_scene()
     if args.soak is not None:
@@ -192,10 +216,12 @@ def run(args: argparse.Namespace) -> int:
         (args.out / "dense").mkdir(exist_ok=True)
         print("[bench] exporting the dense reference ...", file=sys.stderr)
         export_dense(cfg, args.out / "dense" / "dense.onnx")
-    workers = [_Worker(b, args.out / "dense" if b == "dense-runtime" else args.artifacts, scene, args, args.out)
-               for b in args.backends]
+    folders = {b: args.out / "dense" if b == "dense-runtime" else args.artifacts for b in args.backends}
+    workers = [_Worker(b, folders[b], scene, args, args.out) for b in args.backends]
     measure_interleaved(workers, args.frames, args.rounds)
-    results = {w.backend: summarise(w.finish()) for w in workers}
+    raws = {w.backend: w.finish() for w in workers}
+    more = memory_runs([b for b, r in raws.items() if "error" not in r], folders, scene, args)
+    results = {b: summarise(r, more.get(b, [])) for b, r in raws.items()}
     # this machine's speed drifts: the peak is the best of a probe before and one after the backends
     print("[bench] matmul peaks again ...", file=sys.stderr)
     after = matmul_peaks(args.threads)
@@ -208,6 +234,7 @@ def run(args: argparse.Namespace) -> int:
     report = {"machine": machine, "matmul_peak_gflops": peaks,
               "matmul_peak_probes_gflops": {"before": before, "after": after}, "config": cfg.to_dict(),
               "settings": {"frames": args.frames, "warmup": args.warmup, "rounds": args.rounds,
+                           "memory_runs": args.memory_runs,
                            "threads": args.threads, "scene": str(scene), "artifacts": str(args.artifacts),
                            "fast_path_topk": (manifest.data.get("fast_path") or {}).get("topk_agents")},
               "flops": flops, "results": results, "ratios": ratios(results), "sweeps": sweeps}

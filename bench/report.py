@@ -29,7 +29,9 @@ def write_report(report: dict, out: Path) -> Path:
              f"{report['settings']['threads']} threads, config `{report['config']['name']}` "
              f"({report['config']['num_agents']} agent + {report['config']['num_map']} map slots, "
              f"{report['config']['future_steps']}-frame generation); each backend in its own process. "
-             "Latencies are medians (p50) in ms; IM is the peak resident memory of the process in MB."
+             "Latencies are medians (p50) in ms; IM is the peak resident memory of the process in MB, "
+             f"the median over {report['settings'].get('memory_runs', 1)} processes per backend (the timed one "
+             "and further ones, one at a time, each running the same frames)."
              f" The run took {report['wall_minutes']:.1f} minutes.", "",
              "## Efficiency (the paper's table layout)", ""]
     rows = []
@@ -41,6 +43,10 @@ def write_report(report: dict, out: Path) -> Path:
         rows.append([r["label"], BACKENDS[b].representation, _fmt(r["memory_mb"]["peak_rss"], 0),
                      _fmt(lat["IPT"]["p50"]) if "IPT" in lat else "-", _fmt(lat["IGT"]["p50"])])
     lines += [_md_table(["method", "representation", "IM (MB)", "IPT (ms)", "IGT (ms)"], rows), ""]
+    runs = [f"{r['label']} {', '.join(_fmt(x, 0) for x in r['memory_mb']['peak_rss_runs'])}"
+            for r in res.values() if "error" not in r and len(r["memory_mb"].get("peak_rss_runs", ())) > 1]
+    if runs:
+        lines += ["Peak memory of each process (MB): " + "; ".join(runs) + ".", ""]
     lines += ["## Every part, every backend", ""]
     rows = []
     for b, r in res.items():
@@ -52,7 +58,7 @@ def write_report(report: dict, out: Path) -> Path:
     lines += [_md_table(["backend", "part", "p50", "p90", "p99", "mean", "std", "n"], rows), ""]
     lines += ["## Ratios inside this run (row / column)", "",
               "IGT: the median over the rounds of the ratio of the two backends' median IGT in that round "
-              "(each round runs every backend in turn); IM: the ratio of peak memories.", ""]
+              "(each round runs every backend in turn); IM: the ratio of the two IMs (median peak memories).", ""]
     rows = [[k, _fmt(v["IGT"], 2), ", ".join(_fmt(x, 2) for x in v["IGT_per_round"]), _fmt(v["IM"], 2)]
             for k, v in report["ratios"].items()]
     lines += [_md_table(["pair", "IGT ratio", "per round", "IM ratio"], rows), ""]

@@ -58,7 +58,7 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     out = tmp_path / "bench"
     start = time.perf_counter()
     assert main(["bench", "--artifacts", str(folder), "--out", str(out), "--frames", "3", "--rounds", "2",
-                 "--warmup", "1", "--no-sweeps", "--backends", "pytorch-eager", "runtime-fp32",
+                 "--warmup", "1", "--no-sweeps", "--memory-runs", "2", "--backends", "pytorch-eager", "runtime-fp32",
                  "runtime-fp32-no-arena", "runtime-fp32-arena"]) == 0
     minutes = (time.perf_counter() - start) / 60.0
     report = json.loads((out / "bench.json").read_text())
@@ -69,6 +69,11 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
         assert r["latency_ms"]["IGT"]["n"] == 3 and r["latency_ms"]["IGT"]["p50"] > 0
         assert r["memory_mb"]["peak_rss"] >= r["memory_mb"]["after_load"] > 0
         raw = json.loads((out / f"raw_{backend}.json").read_text())  # 3 frames in 2 rounds: 2 + 1
+        # IM: the median of the timed process's peak and a second process's, which ran the same frames
+        second = json.loads((out / f"raw_{backend}.mem1.json").read_text())
+        assert len(second["timings_ms"]) == 3
+        assert r["memory_mb"]["peak_rss_runs"] == [raw["peak_rss_mb"], second["peak_rss_mb"]]
+        assert r["memory_mb"]["peak_rss"] == pytest.approx((raw["peak_rss_mb"] + second["peak_rss_mb"]) / 2)
         assert [t["round"] for t in raw["timings_ms"]] == [0, 0, 1]
         assert r["IGT_p50_per_round"][1] == raw["timings_ms"][2]["rollout"]
     pair = report["ratios"]["runtime-fp32 / pytorch-eager"]
@@ -85,6 +90,9 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     md = (out / "bench.md").read_text()
     assert "| method | representation | IM (MB) | IPT (ms) | IGT (ms) |" in md and "## Targets" in md
     assert f"The run took {report['wall_minutes']:.1f} minutes." in md
+    assert "the median over 2 processes per backend" in md and "Peak memory of each process (MB): " in md
+    eager, fp32 = (report["results"][b]["memory_mb"]["peak_rss"] for b in ("pytorch-eager", "runtime-fp32"))
+    assert report["ratios"]["runtime-fp32 / pytorch-eager"]["IM"] == pytest.approx(fp32 / eager)
 
 
 def test_roofline_and_pytorch_note_follow_the_cpu():
@@ -148,9 +156,14 @@ def test_bench_reports_a_failing_backend_and_refuses_bad_rounds(tiny_artifacts, 
     assert main(["bench", "--artifacts", str(tiny_artifacts[0]), "--out", str(out), "--frames", "2", "--rounds", "3",
                  "--no-sweeps"]) == 1
     assert "--rounds must be between 1 and --frames (2), got 3" in capsys.readouterr().err and not out.exists()
+    assert main(["bench", "--artifacts", str(tiny_artifacts[0]), "--out", str(out), "--memory-runs", "0"]) == 1
+    assert "--memory-runs must be at least 1, got 0" in capsys.readouterr().err and not out.exists()
     # no int8 graphs in the tiny export: the fast path's process fails at load
     assert main(["bench", "--artifacts", str(tiny_artifacts[0]), "--out", str(out), "--frames", "2", "--rounds", "2",
                  "--warmup", "0", "--no-sweeps", "--backends", "runtime-fast", "runtime-fp32"]) == 0
     report = json.loads((out / "bench.json").read_text())
     assert "no int8 graphs" in report["results"]["runtime-fast"]["error"]
     assert report["results"]["runtime-fp32"]["latency_ms"]["IGT"]["n"] == 2 and report["ratios"] == {}
+    # the failed backend gets no further memory processes; the other its default two
+    assert len(report["results"]["runtime-fp32"]["memory_mb"]["peak_rss_runs"]) == 3
+    assert not list(out.glob("raw_runtime-fast.mem*"))
