@@ -30,7 +30,8 @@ WORKER_TIMEOUT_S = 3600  # s: the longest a worker may take to load, warm up or 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench", help="the paper's efficiency table, measured on this machine",
-        description="Measure memory (IM: peak RSS per process), the baseline head (IPT), the 4-frame generation "
+        description="Measure memory (IM: peak RSS, the median of --memory-runs processes per backend), the "
+                    "baseline head (IPT), the 4-frame generation "
                     "(IGT: Sparse Dreamer + FMP per step, cache updates included), refiners, ATS and the whole "
                     "frame for PyTorch eager, torch.compile + bf16, the runtime (fp32 with one shared arena, the "
                     "arena off, an arena per stage; fast path) and a "
