@@ -15,6 +15,7 @@ import queue
 import subprocess
 import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 from time import perf_counter
 
@@ -147,7 +148,7 @@ def memory_runs(backends: list[str], artifacts: dict[str, Path], scene: Path, ar
     return peaks
 
 
-def summarise(raw: dict, more_peaks: list[float] = ()) -> dict:
+def summarise(raw: dict, more_peaks: Sequence[float] = ()) -> dict:
     """Latency statistics per part (ms) and memory (MB) of one backend's raw run; IM (``peak_rss``)
     the median over its process and the ``more_peaks`` of further processes (``peak_rss_runs``)."""
     if "error" in raw:

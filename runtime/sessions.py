@@ -30,10 +30,9 @@ def _register_shared_arena() -> None:
 def session_options(threads: int | None = None, arena: str = "shared") -> ort.SessionOptions:
     """Sequential execution, full graph optimisation, ``threads`` intra-op threads (None: all cores).
 
-    Sequential because the stages' independent branches are small: onnxruntime's parallel
-    mode (2 inter-op threads, 1 or 2 intra-op) ran the fast path's dreamer in 55 and 106 ms
-    respectively against 42 ms sequential (one /tmp probe, not in ``bench.json``, on the
-    2-core AVX-512 EPYC of the README's benchmarks).
+    Sequential because the stages' independent branches are small: in a probe on a 2-core CPU
+    onnxruntime's parallel mode (2 inter-op threads, 1 or 2 intra-op) ran the fast path's
+    dreamer slower than sequential execution.
 
     ``arena`` (one of ``ARENA_MODES``): where intermediate tensors live. Measured on the paper
     config (``sparseworld bench``: runtime-fp32, -no-arena and -arena): one arena shared by the
