@@ -110,6 +110,7 @@ def _make(pool: BoxPool | None):
 
 _DISTANCE = fcl.DistanceRequest(enable_nearest_points=True)
 _CONTACT = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
+_COLLIDE = fcl.CollisionRequest()
 
 
 def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
@@ -120,8 +121,17 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
     Boxes that just touch have no nearest-point direction: the push then runs from the
     agent's centre to the ego's.
     """
+    d, nx, ny, _ = _signed_query(ego, agent, may_overlap)
+    return d, np.array([nx, ny])
+
+
+def _signed_query(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
+                  may_overlap: bool) -> tuple[float, float, float, bool]:
+    """:func:`signed_distance` as scalars ``(d, nx, ny, overlapping)``, ``overlapping`` fcl's
+    collision query's answer (False when skipped)."""
     contact = fcl.CollisionResult()
-    if may_overlap and fcl.collide(ego, agent, _CONTACT, contact):
+    overlapping = may_overlap and fcl.collide(ego, agent, _CONTACT, contact) > 0
+    if overlapping:
         c = contact.contacts[0]  # normal: from the ego towards the agent
         d, (px, py, _) = -float(c.penetration_depth), -c.normal
     else:
@@ -133,7 +143,7 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
         (ex, ey, _), (ax, ay, _) = ego.getTranslation(), agent.getTranslation()
         px, py = ex - ax, ey - ay
     norm = math.hypot(px, py)
-    return d, (np.array([px / norm, py / norm]) if norm > 1e-12 else np.array([1.0, 0.0]))
+    return (d, px / norm, py / norm, overlapping) if norm > 1e-12 else (d, 1.0, 0.0, overlapping)
 
 
 class EgoObjects:
@@ -220,51 +230,49 @@ class Obstacles:
             obj = self._objects[(t, k)] = self._make(self.boxes[t, k])
         return obj
 
-    def sav(self, ego: np.ndarray, theta: float = THETA, ego_objects: list[EgoObjects] | None = None,
-            sep: np.ndarray | None = None) -> np.ndarray:
+    def assess(self, ego: np.ndarray, theta: float = THETA, ego_objects: list[EgoObjects] | None = None,
+               sep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Safety Adjustment Vectors ``[C, P, 2]`` of the C trajectories of ego boxes ``[C, P, 5]``
-        (``[P, 2]`` of ``[P, 5]``; see the module docstring); ``ego_objects``: their fcl objects,
+        (``[P, 2]`` of ``[P, 5]``; see the module docstring) and ``[C, P]`` (``[P]``): does the ego
+        box overlap one of the boxes (fcl's collision query, which the SAV makes of every pair the
+        separation screen cannot rule out; needs ``theta > 0``). ``ego_objects``: their fcl objects,
         one :class:`EgoObjects` per trajectory, ``sep``: ``[C, P, K]`` separations, if made already."""
+        if not theta > 0:
+            raise ValueError(f"theta must be > 0 m, got {theta}")
         egos = ego.reshape(-1, *ego.shape[-2:])
         objs = [EgoObjects(e) for e in egos] if ego_objects is None else ego_objects
         sep = separation(egos, self.boxes) if sep is None else sep
         out = np.zeros(egos.shape[:2] + (2,))
-        for c, t, k in np.argwhere(_near_each(sep, self.mask, theta)):
-            d, n = signed_distance(objs[c][t], self.object(t, k), may_overlap=sep[c, t, k] <= _NEAR_SLACK)
+        hit = np.zeros(egos.shape[:2], bool)
+        for c, t, k in np.argwhere(_near_each(sep, self.mask, theta)).tolist():
+            d, nx, ny, overlapping = _signed_query(objs[c][t], self.object(t, k), sep[c, t, k] <= _NEAR_SLACK)
+            hit[c, t] |= overlapping
             if d < theta:
-                out[c, t] += (theta - d) * n
-        return out.reshape(ego.shape[:-1] + (2,))
+                out[c, t, 0] += (theta - d) * nx
+                out[c, t, 1] += (theta - d) * ny
+        return out.reshape(ego.shape[:-1] + (2,)), hit.reshape(ego.shape[:-1])
 
 
 def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[EgoObjects],
                seps: list[np.ndarray] | None = None) -> np.ndarray:
-    """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box of any forecast at step t? One
-    python-fcl broadphase manager per step holds the agents of every forecast that may touch
-    one of the C ego boxes, and each ego box that may touch one of them is checked against it
-    (``seps``: per forecast, separations ``[C, P, K]``, if made already)."""
+    """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box of any forecast at step t? fcl's
+    collision query decides every pair the separation screen leaves (``seps``: per forecast,
+    separations ``[C, P, K]``, if made already), until a step's first hit. No broadphase manager:
+    the screen already is one, and building a manager per step cost more than the few queries."""
     egos = egos.reshape(-1, *egos.shape[-2:])
     seps = seps or separations(egos, forecasts)
-    near = [_near_each(sep, f.mask, 0.0) for f, sep in zip(forecasts, seps)]  # [C, P, K] per forecast
-    touching = near[0].any(axis=2)  # [C, P]
-    for n in near[1:]:
-        touching |= n.any(axis=2)
     hit = np.zeros(egos.shape[:2], bool)
-    for t in np.flatnonzero(touching.any(axis=0)):
-        manager = fcl.DynamicAABBTreeCollisionManager()
-        manager.registerObjects([f.object(t, k) for f, n in zip(forecasts, near)
-                                 for k in np.flatnonzero(n[:, t].any(axis=0))])
-        manager.setup()
-        for c in np.flatnonzero(touching[:, t]):
-            data = fcl.CollisionData()
-            manager.collide(ego_objects[c][t], data, fcl.defaultCollisionCallback)
-            hit[c, t] = data.result.is_collision
+    for f, sep in zip(forecasts, seps):
+        for c, t, k in np.argwhere(_near_each(sep, f.mask, 0.0)).tolist():
+            if not hit[c, t]:
+                hit[c, t] = fcl.collide(ego_objects[c][t], f.object(t, k), _COLLIDE, fcl.CollisionResult()) > 0
     return hit
 
 
 def sav_vectors(ego_xy: np.ndarray, ego_size: tuple[float, float], center_offset: float, agent_boxes: np.ndarray,
                 agent_mask: np.ndarray, theta: float = THETA) -> np.ndarray:
     """Safety Adjustment Vectors ``[P, 2]`` of an ego trajectory against agent boxes ``[P, K, 5]``."""
-    return Obstacles(agent_boxes, agent_mask).sav(ego_boxes(ego_xy, ego_size, center_offset), theta)
+    return Obstacles(agent_boxes, agent_mask).assess(ego_boxes(ego_xy, ego_size, center_offset), theta)[0]
 
 
 def scl(vectors: np.ndarray) -> float | np.ndarray:

@@ -7,10 +7,10 @@ least ``MIN_OBSTACLE_SCORE``, moved along its best motion mode, once with the ba
 motion and once with the refined motion (oriented boxes with the agent's size; heading
 along its motion). For each candidate:
 
-- collision: does the ego box overlap an obstacle at any step, under either forecast
-  (python-fcl broadphase managers, one per step and forecast);
 - SAV and SCL (``runtime/safety.py``) under each forecast; the candidate keeps the worse
-  (higher-SCL) of the two, with its adjustment vectors.
+  (higher-SCL) of the two, with its adjustment vectors;
+- collision: does the ego box overlap an obstacle at any step, under either forecast
+  (python-fcl's collision query, asked by the SAV of every pair the separation screen leaves).
 
 Rule: the collision-free candidate with the lowest SCL; ties go to ``refined``, then
 ``base``, then ``future``, and SCLs within ``SCL_TIE`` of the lowest are ties (``base``
@@ -18,7 +18,7 @@ and ``future`` share their first waypoint, so where only that step needs adjusti
 SCLs are equal but for float rounding, which would otherwise decide). If every candidate
 collides, the lowest-SCL candidate is taken
 the same way and ``all_collide`` says so. The selected plan plus its adjustment vectors
-is the adjusted plan.
+is the adjusted plan, checked again for collisions (``adjusted_collides``).
 """
 from __future__ import annotations
 
@@ -87,8 +87,9 @@ def select_trajectory(candidates: dict[str, np.ndarray], forecasts: list[tuple[n
     objects = [EgoObjects(e, pool) for e in egos]
     obstacles = [Obstacles(b, m, pool) for b, m in forecasts]
     seps = separations(egos, obstacles)  # [3, P, K] per forecast: screens fcl's queries
-    steps = collisions(obstacles, egos, objects, seps)  # under either forecast
-    savs = np.stack([obs.sav(egos, theta, objects, sep) for obs, sep in zip(obstacles, seps)])  # [F, 3, P, 2]
+    assessed = [obs.assess(egos, theta, objects, sep) for obs, sep in zip(obstacles, seps)]
+    savs = np.stack([sav for sav, _ in assessed])  # [F, 3, P, 2]
+    steps = np.logical_or.reduce([hit for _, hit in assessed])  # [3, P]: collides under either forecast
     scls = scl(savs)  # [F, 3]
     worst = scls.argmax(axis=0)  # per candidate the forecast with the higher SCL (the first on ties)
     reports = {name: CandidateReport(name, trajs[i], bool(steps[i].any()), steps[i], float(scls[worst[i], i]),

@@ -354,6 +354,35 @@ def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
     assert kept > 500 and dropped > 500  # both sides were exercised
 
 
+def test_overlaps_found_by_the_sav_queries_are_fcls_on_every_pair():
+    """The trajectory selection takes its collision flags from the SAV's screened fcl queries and
+    checks the adjusted plan with ``collisions``: both equal fcl's collision query on every
+    (ego box, agent box) pair of the step, unscreened, on random crowded scenes; theta <= 0 is refused."""
+    import fcl
+
+    from sparseworld.runtime.safety import EgoObjects, Obstacles, collisions
+
+    rng = np.random.default_rng(1)
+    hits = 0
+    for _ in range(40):
+        egos = np.concatenate([rng.uniform(-6, 6, (3, 6, 2)), rng.uniform(-3, 3, (3, 6, 1)), rng.uniform(1, 6, (3, 6, 1)),
+                               rng.uniform(0.5, 3, (3, 6, 1))], -1)
+        agents = np.concatenate([rng.uniform(-8, 8, (6, 9, 2)), rng.uniform(-3, 3, (6, 9, 1)),
+                                 rng.uniform(0.3, 6, (6, 9, 2))], -1)
+        mask = rng.random((6, 9)) < 0.8
+        want = np.array([[any(mask[t, k] and fcl.collide(box_object(egos[c, t]), box_object(agents[t, k]),
+                                                         fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+                              for k in range(9)) for t in range(6)] for c in range(3)])
+        obstacles = Obstacles(agents, mask)
+        _, got = obstacles.assess(egos)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(collisions([obstacles], egos, [EgoObjects(e) for e in egos]), want)
+        hits += int(want.sum())
+    assert 50 < hits < 40 * 18  # overlapping and clear steps both exercised
+    with pytest.raises(ValueError, match="theta"):
+        Obstacles(agents, mask).assess(egos, theta=0.0)
+
+
 def test_signed_distance_of_overlapping_boxes_does_not_depend_on_the_heap():
     """An ego box overlapping an agent box along parallel faces (a pair from a tiny-model run):
     fcl's signed-distance query gave witness points that differed by ~4e-13 m depending on
