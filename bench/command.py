@@ -15,7 +15,7 @@ import queue
 import subprocess
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from time import perf_counter
 
@@ -124,12 +124,15 @@ class _Worker:
         return json.loads(self.target.read_text())
 
 
-def measure_interleaved(workers: list[_Worker], frames: int, rounds: int) -> None:
+def measure_interleaved(workers: list[_Worker], frames: int, rounds: int,
+                        after_round: Callable[[], None] | None = None) -> None:
     """``frames`` timed frames per backend in ``rounds`` turns each; every round all backends in
-    turn, the order rotating from round to round."""
+    turn, the order rotating from round to round; ``after_round`` is called after each."""
     for r in range(rounds):
         for w in workers[r % len(workers):] + workers[:r % len(workers)]:
             w.turn(frames // rounds + (r < frames % rounds))
+        if after_round is not None:
+            after_round()
         print(f"[bench] round {r + 1}/{rounds} done", file=sys.stderr)
 
 
@@ -220,21 +223,23 @@ def run(args: argparse.Namespace) -> int:
         export_dense(cfg, args.out / "dense" / "dense.onnx")
     folders = {b: args.out / "dense" if b == "dense-runtime" else args.artifacts for b in args.backends}
     workers = [_Worker(b, folders[b], scene, args, args.out) for b in args.backends]
-    measure_interleaved(workers, args.frames, args.rounds)
+    # this machine's speed drifts by up to 2.5x within seconds: the peak is the best of the probe
+    # before the backends, one after every round and one after the memory runs
+    round_probes: list[dict[str, float]] = []
+    measure_interleaved(workers, args.frames, args.rounds, lambda: round_probes.append(matmul_peaks(args.threads)))
     raws = {w.backend: w.finish() for w in workers}
     more = memory_runs([b for b, r in raws.items() if "error" not in r], folders, scene, args)
     results = {b: summarise(r, more.get(b, [])) for b, r in raws.items()}
-    # this machine's speed drifts: the peak is the best of a probe before and one after the backends
     print("[bench] matmul peaks again ...", file=sys.stderr)
     after = matmul_peaks(args.threads)
-    peaks = {k: max(before[k], after[k]) for k in before}
+    peaks = {k: max(p[k] for p in (before, *round_probes, after)) for k in before}
     sweeps = None
     if not args.no_sweeps:
         from sparseworld.bench.sweeps import run_sweeps
         sweeps = run_sweeps(cfg, args.threads, log=lambda s: print(s, file=sys.stderr))
     flops = stage_flops(cfg)
     report = {"machine": machine, "matmul_peak_gflops": peaks,
-              "matmul_peak_probes_gflops": {"before": before, "after": after}, "config": cfg.to_dict(),
+              "matmul_peak_probes_gflops": {"before": before, "rounds": round_probes, "after": after}, "config": cfg.to_dict(),
               "settings": {"frames": args.frames, "warmup": args.warmup, "rounds": args.rounds,
                            "memory_runs": args.memory_runs,
                            "threads": args.threads, "scene": str(scene), "artifacts": str(args.artifacts),

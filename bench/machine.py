@@ -63,6 +63,7 @@ def matmul_peaks(threads: int, n: int = 1024) -> dict[str, float]:
     from onnx import TensorProto, helper, numpy_helper
     from onnxruntime.quantization import quantize_dynamic
 
+    from sparseworld.export.onnx_export import quiet_logs
     from sparseworld.export.quantize import QUANTIZE_OPTIONS
     from sparseworld.runtime.sessions import session_options
 
@@ -77,7 +78,8 @@ def matmul_peaks(threads: int, n: int = 1024) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         fp32, int8 = Path(tmp) / "mm.onnx", Path(tmp) / "mm.int8.onnx"
         onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(fp32))
-        quantize_dynamic(str(fp32), str(int8), **QUANTIZE_OPTIONS)
+        with quiet_logs(""):  # the quantizer's advice to pre-process a one-MatMul graph
+            quantize_dynamic(str(fp32), str(int8), **QUANTIZE_OPTIONS)
         for name, path in (("ort_fp32", fp32), ("ort_int8", int8)):
             sess = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
             out[name] = _best_rate(lambda: sess.run(None, {"a": a}), flops)

@@ -63,13 +63,15 @@ def write_report(report: dict, out: Path) -> Path:
             for k, v in report["ratios"].items()]
     lines += [_md_table(["pair", "IGT ratio", "per round", "IM ratio"], rows), ""]
     peaks, probes = report["matmul_peak_gflops"], report["matmul_peak_probes_gflops"]
-    lines += ["## Roofline", "", "Matrix-multiply peaks measured in this run (GFLOP/s, 1024^3, the better of a probe "
-              "before and one after the backends): " + ", ".join(
-                  f"{k} {v:.0f} ({probes['before'][k]:.0f} / {probes['after'][k]:.0f})" for k, v in peaks.items())
+    order = [probes["before"], *probes.get("rounds", []), probes["after"]]
+    lines += ["## Roofline", "", "Matrix-multiply peaks measured in this run (GFLOP/s, 1024^3, the best of the probes "
+              "before the backends, after each round and at the end; each probe in brackets, in that order): "
+              + ", ".join(f"{k} {v:.0f} ({' / '.join(f'{p[k]:.0f}' for p in order)})" for k, v in peaks.items())
               + ".", ""]
     rows = [[res[b]["label"], stage, _fmt(v["gflops"]), v["peak"], _fmt(v["percent_of_peak"])]
             for b, row in report["roofline"].items() for stage, v in row.items()]
     lines += [_md_table(["backend", "stage", "achieved GFLOP/s", "peak used", "% of peak"], rows), ""]
+    lines += above_peak_note(report["roofline"])
     lines += ["Analytic FLOPs per call (GFLOP): " + ", ".join(f"{k} {v / 1e9:.2f}" for k, v in report["flops"].items())
               + (f"; dense step {report['dense_flops_per_step'] / 1e9:.2f}" if "dense_flops_per_step" in report else "")
               + ".", ""]
@@ -90,6 +92,14 @@ def write_report(report: dict, out: Path) -> Path:
     print(format_table(["target", "measured", ""], [[t["target"], f"{t['measured']:.3g} {t['unit']}",
                                                      "pass" if t["passed"] else "FAIL"] for t in report["targets"]]))
     return path
+
+
+def above_peak_note(roofline: dict) -> list[str]:
+    """Report lines saying so when a stage ran above its measured peak (none otherwise)."""
+    if not any((v["percent_of_peak"] or 0) > 100 for row in roofline.values() for v in row.values()):
+        return []
+    return ["Above 100%: a stage ran faster than every probe of its peak; the machine was faster while the "
+            "stage ran than during any probe, and the percentages are no bound in this run.", ""]
 
 
 def _pytorch_note(report: dict) -> str:

@@ -86,7 +86,9 @@ def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     assert "runtime-fp32 / pytorch-eager" in report["ratios"]
     assert report["matmul_peak_gflops"]["ort_fp32"] > 0 and report["machine"]["cores"] >= 1
     probes = report["matmul_peak_probes_gflops"]
-    assert report["matmul_peak_gflops"]["ort_fp32"] == max(probes["before"]["ort_fp32"], probes["after"]["ort_fp32"])
+    assert len(probes["rounds"]) == 2  # one probe after each round
+    assert report["matmul_peak_gflops"]["ort_fp32"] == max(p["ort_fp32"] for p in
+                                                           (probes["before"], *probes["rounds"], probes["after"]))
     md = (out / "bench.md").read_text()
     assert "| method | representation | IM (MB) | IPT (ms) | IGT (ms) |" in md and "## Targets" in md
     assert f"The run took {report['wall_minutes']:.1f} minutes." in md
@@ -100,7 +102,7 @@ def test_roofline_and_pytorch_note_follow_the_cpu():
     PyTorch's best path says what this run measured, either way round."""
     from sparseworld.bench.command import ratios, roofline
     from sparseworld.bench.machine import bf16_hardware
-    from sparseworld.bench.report import _pytorch_note
+    from sparseworld.bench.report import _pytorch_note, above_peak_note
 
     lat = {"dreamer_call": {"p50": 100.0}, "fmp_call": {"p50": 50.0}}
     results = {"pytorch-compile-bf16": {"latency_ms": {**lat, "IGT": {"p50": 600.0}}},
@@ -111,7 +113,9 @@ def test_roofline_and_pytorch_note_follow_the_cpu():
     row = roofline(results, flops, None, peaks, bf16=False)
     assert row["pytorch-compile-bf16"]["dreamer_step"]["percent_of_peak"] is None
     assert row["runtime-fp32"]["dreamer_step"]["percent_of_peak"] == pytest.approx(50.0)  # 100 of 200 GFLOP/s
-    assert roofline(results, flops, None, peaks)["pytorch-compile-bf16"]["dreamer_step"]["percent_of_peak"] > 100
+    above = roofline(results, flops, None, peaks)
+    assert above["pytorch-compile-bf16"]["dreamer_step"]["percent_of_peak"] > 100
+    assert above_peak_note(row) == [] and "Above 100%" in above_peak_note(above)[0]  # the report says so
     # the note reads the run's pair-by-pair ratios (per-round medians), not the backends' p50s
     def note(flags, **rounds):
         for b, r in rounds.items():
