@@ -6,6 +6,10 @@ the scene and its frames, then per frame the peak above the memory before it (``
 through ``/proc/self/clear_refs``) and what stays after it; last, glibc's heap (``mallinfo2``):
 what it holds from the system and how much of that is in use (the rest is freed memory it keeps
 resident). Linux and glibc only.
+
+``--stages``: also each stage call's peak above the memory before it, in the first frame. With
+``--arena off`` and glibc's mmap threshold fixed (``MALLOC_MMAP_THRESHOLD_=131072``, so that a
+freed tensor goes back to the system at once) that is what the stage's run holds at once.
 """
 from __future__ import annotations
 
@@ -29,6 +33,25 @@ def glibc_heap_mb() -> tuple[float, float]:
     return (m.arena + m.hblkhd) / 2**20, (m.uordblks + m.hblkhd) / 2**20
 
 
+def _stage_peaks(runner, frame_step) -> list[tuple[str, float, float]]:
+    """``(stage, RSS before, peak during)`` of every stage call ``frame_step()`` makes through
+    ``runner`` (the peak restarts at each call)."""
+    run, calls = runner.run, []
+
+    def recorded(stage, feeds):
+        start = rss_mb()
+        reset_peak()
+        out = run(stage, feeds)
+        calls.append((stage, start, peak_rss_mb()))
+        return out
+    runner.run = recorded
+    try:
+        frame_step()
+    finally:
+        runner.run = run
+    return calls
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artifacts", type=Path, required=True, help="an export folder (e.g. out/paper)")
@@ -37,6 +60,7 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=4)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--scene", type=Path, default=None, help="default: the benchmark's scene-0061")
+    p.add_argument("--stages", action="store_true", help="each stage call's peak in the first frame, too")
     a = p.parse_args()
     rows = [("interpreter", rss_mb())]
     import fcl  # noqa: F401
@@ -56,6 +80,11 @@ def main() -> None:
     for (name, mb), prev in zip(rows, [0.0] + [r[1] for r in rows]):
         print(f"{name:<22} {mb:9.1f} {mb - prev:7.1f}")
     for i, frame in enumerate(frames):
+        if a.stages and i == 0:
+            for stage, start, peak in _stage_peaks(rt.pipeline.runner, lambda: rt.step(frame)):
+                print(f"  {stage:<18} peak +{peak - start:.1f} MB over the {start:.1f} before its call")
+            print(f"frame 1: the stage calls above, after it {rss_mb():.1f}")
+            continue
         before = rss_mb()
         reset_peak()
         rt.step(frame)

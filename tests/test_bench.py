@@ -53,6 +53,24 @@ def test_memory_probe_reports_every_phase(tiny_artifacts):
     assert held >= used > 0
 
 
+def test_memory_probe_reports_each_stage_call_of_the_first_frame(tiny_artifacts):
+    import re
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "sparseworld.bench.memory", "--artifacts", str(tiny_artifacts[0]),
+                          "--frames", "2", "--threads", "1", "--stages", "--arena", "off"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    calls = re.findall(r"^  (\w+) +peak \+([\d.]+) MB over the ([\d.]+) before its call$", out.stdout, re.M)
+    names = [c[0] for c in calls]
+    steps = names.count("dreamer_step")
+    assert steps >= 1 and names == ["baseline_head"] + ["dreamer_step", "future_planner"] * steps + [
+        "motion_refiner", "planning_refiner"], out.stdout
+    assert "frame 1: the stage calls above" in out.stdout  # its own peak is not claimed
+    assert len(re.findall(r"^frame 2: peak ", out.stdout, re.M)) == 1
+
+
 def test_bench_writes_its_report(tiny_artifacts, tmp_path):
     folder = tiny_artifacts[0]
     out = tmp_path / "bench"
