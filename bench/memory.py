@@ -9,7 +9,9 @@ resident). Linux and glibc only.
 
 ``--stages``: also each stage call's peak above the memory before it, in the first frame. With
 ``--arena off`` and glibc's mmap threshold fixed (``MALLOC_MMAP_THRESHOLD_=131072``, so that a
-freed tensor goes back to the system at once) that is what the stage's run holds at once.
+freed tensor goes back to the system at once) that is what the stage's run holds at once. The
+first call of each session is its first run (the dreamer's and FMP's later calls in the frame
+show whether that added anything).
 """
 from __future__ import annotations
 
@@ -44,11 +46,11 @@ def _stage_peaks(runner, frame_step) -> list[tuple[str, float, float]]:
         out = run(stage, feeds)
         calls.append((stage, start, peak_rss_mb()))
         return out
-    runner.run = recorded
+    runner.run = recorded  # shadows the class's method on this instance until the frame is done
     try:
         frame_step()
     finally:
-        runner.run = run
+        del runner.run
     return calls
 
 
@@ -83,7 +85,7 @@ def main() -> None:
         if a.stages and i == 0:
             for stage, start, peak in _stage_peaks(rt.pipeline.runner, lambda: rt.step(frame)):
                 print(f"  {stage:<18} peak +{peak - start:.1f} MB over the {start:.1f} before its call")
-            print(f"frame 1: the stage calls above, after it {rss_mb():.1f}")
+            print(f"frame 1: per-stage peaks above; RSS after it {rss_mb():.1f} MB")
             continue
         before = rss_mb()
         reset_peak()

@@ -98,8 +98,8 @@ def above_peak_note(roofline: dict) -> list[str]:
     """Report lines saying so when a stage ran above its measured peak (none otherwise)."""
     if not any((v["percent_of_peak"] or 0) > 100 for row in roofline.values() for v in row.values()):
         return []
-    return ["Above 100%: a stage ran faster than every probe of its peak; the machine was faster while the "
-            "stage ran than during any probe, and the percentages are no bound in this run.", ""]
+    return ["Above 100%: a stage ran faster than every probe of its peak; the probes fell in slower moments "
+            "of the machine, underestimate the peak, and the percentages overstate the efficiency in this run.", ""]
 
 
 def _pytorch_note(report: dict) -> str:

@@ -127,11 +127,14 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
 
 def _signed_query(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
                   may_overlap: bool) -> tuple[float, float, float, bool]:
-    """:func:`signed_distance` as scalars ``(d, nx, ny, overlapping)``, ``overlapping`` fcl's
-    collision query's answer (False when skipped)."""
+    """:func:`signed_distance` as scalars ``(d, nx, ny, overlapping)``, ``overlapping`` the answer
+    of fcl's plain collision query (the one :func:`collisions` asks; False when skipped)."""
     contact = fcl.CollisionResult()
-    overlapping = may_overlap and fcl.collide(ego, agent, _CONTACT, contact) > 0
-    if overlapping:
+    penetrating = may_overlap and fcl.collide(ego, agent, _CONTACT, contact) > 0
+    # boxes that just touch: the query with contacts can find no contact where the plain one
+    # counts a collision (never the other way round), so the plain one decides those
+    overlapping = penetrating or (may_overlap and fcl.collide(ego, agent, _COLLIDE, fcl.CollisionResult()) > 0)
+    if penetrating:
         c = contact.contacts[0]  # normal: from the ego towards the agent
         d, (px, py, _) = -float(c.penetration_depth), -c.normal
     else:

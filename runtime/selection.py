@@ -10,7 +10,8 @@ along its motion). For each candidate:
 - SAV and SCL (``runtime/safety.py``) under each forecast; the candidate keeps the worse
   (higher-SCL) of the two, with its adjustment vectors;
 - collision: does the ego box overlap an obstacle at any step, under either forecast
-  (python-fcl's collision query, asked by the SAV of every pair the separation screen leaves).
+  (python-fcl's collision query, which the SAV asks of every pair the separation screen cannot
+  rule out as overlapping).
 
 Rule: the collision-free candidate with the lowest SCL; ties go to ``refined``, then
 ``base``, then ``future``, and SCLs within ``SCL_TIE`` of the lowest are ties (``base``

@@ -67,7 +67,7 @@ def test_memory_probe_reports_each_stage_call_of_the_first_frame(tiny_artifacts)
     steps = names.count("dreamer_step")
     assert steps >= 1 and names == ["baseline_head"] + ["dreamer_step", "future_planner"] * steps + [
         "motion_refiner", "planning_refiner"], out.stdout
-    assert "frame 1: the stage calls above" in out.stdout  # its own peak is not claimed
+    assert "frame 1: per-stage peaks above" in out.stdout  # its own peak is not claimed
     assert len(re.findall(r"^frame 2: peak ", out.stdout, re.M)) == 1
 
 

@@ -379,8 +379,21 @@ def test_overlaps_found_by_the_sav_queries_are_fcls_on_every_pair():
         np.testing.assert_array_equal(collisions([obstacles], egos, [EgoObjects(e) for e in egos]), want)
         hits += int(want.sum())
     assert 50 < hits < 40 * 18  # overlapping and clear steps both exercised
-    with pytest.raises(ValueError, match="theta"):
-        Obstacles(agents, mask).assess(egos, theta=0.0)
+    # boxes that touch face to face (to rounding), where fcl's query with contacts, which the SAV
+    # needs, finds no contact in about one case in ten while the plain query counts a collision
+    yaw, length, width = rng.uniform(-3, 3, 300), rng.uniform(1, 5, (300, 2)), rng.uniform(1, 5, (300, 2))
+    shift = rng.uniform(-0.4, 0.4, 300) * width[:, 0]
+    ego = np.stack([np.zeros(300), np.zeros(300), yaw, length[:, 0], width[:, 0]], -1)[:, None]  # [300, 1, 5]
+    ahead, side = length.sum(1) / 2, shift
+    agent = np.stack([np.cos(yaw) * ahead - np.sin(yaw) * side, np.sin(yaw) * ahead + np.cos(yaw) * side, yaw,
+                      length[:, 1], width[:, 1]], -1)[:, None, None]  # [300, 1, 1, 5]
+    for e, a in zip(ego, agent):
+        want = fcl.collide(box_object(e[0]), box_object(a[0, 0]), fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+        obstacles = Obstacles(a, np.ones((1, 1), bool))
+        assert obstacles.assess(e)[1][0] == want == collisions([obstacles], e, [EgoObjects(e)])[0, 0]
+    for theta in (0.0, -0.5):
+        with pytest.raises(ValueError, match="theta"):
+            Obstacles(agents, mask).assess(egos, theta=theta)
 
 
 def test_signed_distance_of_overlapping_boxes_does_not_depend_on_the_heap():
