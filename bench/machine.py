@@ -83,12 +83,9 @@ def matmul_peaks(threads: int, n: int = 1024) -> dict[str, float]:
         for name, path in (("ort_fp32", fp32), ("ort_int8", int8)):
             sess = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
             out[name] = _best_rate(lambda: sess.run(None, {"a": a}), flops)
-    try:
-        import torch
-        torch.set_num_threads(threads)
-        for name, dt in (("torch_fp32", torch.float32), ("torch_bf16", torch.bfloat16)):
-            a = torch.randn(n, n, dtype=dt)
-            out[name] = _best_rate(lambda: torch.mm(a, a), flops)
-    except ImportError:
-        pass
+    import torch  # the benchmarks need the training extra (the int8 options come from export/)
+    torch.set_num_threads(threads)
+    for name, dt in (("torch_fp32", torch.float32), ("torch_bf16", torch.bfloat16)):
+        a = torch.randn(n, n, dtype=dt)
+        out[name] = _best_rate(lambda: torch.mm(a, a), flops)
     return out
