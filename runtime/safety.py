@@ -113,6 +113,11 @@ _CONTACT = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
 _COLLIDE = fcl.CollisionRequest()
 
 
+def _overlaps(ego: fcl.CollisionObject, agent: fcl.CollisionObject) -> bool:
+    """fcl's plain collision query: the one answer to "do these boxes overlap" (touching counts)."""
+    return fcl.collide(ego, agent, _COLLIDE, fcl.CollisionResult()) > 0
+
+
 def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
                     may_overlap: bool = True) -> tuple[float, np.ndarray]:
     """``(d, n)``: signed distance and the unit push direction of the ego (see module docstring);
@@ -128,12 +133,12 @@ def signed_distance(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
 def _signed_query(ego: fcl.CollisionObject, agent: fcl.CollisionObject,
                   may_overlap: bool) -> tuple[float, float, float, bool]:
     """:func:`signed_distance` as scalars ``(d, nx, ny, overlapping)``, ``overlapping`` the answer
-    of fcl's plain collision query (the one :func:`collisions` asks; False when skipped)."""
+    of :func:`_overlaps` (the one :func:`collisions` asks; False when skipped)."""
     contact = fcl.CollisionResult()
     penetrating = may_overlap and fcl.collide(ego, agent, _CONTACT, contact) > 0
     # boxes that just touch: the query with contacts can find no contact where the plain one
     # counts a collision (never the other way round), so the plain one decides those
-    overlapping = penetrating or (may_overlap and fcl.collide(ego, agent, _COLLIDE, fcl.CollisionResult()) > 0)
+    overlapping = penetrating or (may_overlap and _overlaps(ego, agent))
     if penetrating:
         c = contact.contacts[0]  # normal: from the ego towards the agent
         d, (px, py, _) = -float(c.penetration_depth), -c.normal
@@ -268,7 +273,7 @@ def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[E
     for f, sep in zip(forecasts, seps):
         for c, t, k in np.argwhere(_near_each(sep, f.mask, 0.0)).tolist():
             if not hit[c, t]:
-                hit[c, t] = fcl.collide(ego_objects[c][t], f.object(t, k), _COLLIDE, fcl.CollisionResult()) > 0
+                hit[c, t] = _overlaps(ego_objects[c][t], f.object(t, k))
     return hit
 
 
