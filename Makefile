@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 # a multi-GB CUDA build); elsewhere any torch >= 2.4 works.
 TORCH ?= torch==2.13.0
 
-.PHONY: demo test clean
+.PHONY: demo test lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,8 +27,12 @@ $(VENV)/.demo: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.demo
 	$(BIN)/sparseworld demo
 
-test: $(VENV)/.dev
+# the linter (ruff: pycodestyle, pyflakes, bugbear; settings in pyproject.toml), then the tests
+test: lint
 	$(BIN)/python -m pytest -q
+
+lint: $(VENV)/.dev
+	$(BIN)/ruff check .
 
 clean:
 	rm -rf $(VENV) build *.egg-info out

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import functools
 import io
 import json
 import tempfile
@@ -45,7 +46,8 @@ def _mha_model(b: int, n: int, d: int, heads: int, masked: bool):
     node = helper.make_node("MultiHeadAttention", ["q", "k", "v", "", "m" if masked else ""], ["o"],
                             domain="com.microsoft", num_heads=heads)
     graph = helper.make_graph([node], "mha", ins, [helper.make_tensor_value_info("o", TensorProto.FLOAT, [b, n, d])])
-    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)])
+    opsets = [helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)]
+    return helper.make_model(graph, opset_imports=opsets)
 
 
 def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int = 2, repeats: int = 10,
@@ -97,7 +99,8 @@ def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int 
             sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         feeds = dict(zip([i.name for i in sess.get_inputs()], (q, k, v, keep)))
         got = sess.run(None, feeds)[0]
-        out[name] = {"ms": median_ms(lambda: sess.run(None, feeds), repeats), "max_err": float(np.abs(got - ref).max())}
+        out[name] = {"ms": median_ms(functools.partial(sess.run, None, feeds), repeats),
+                     "max_err": float(np.abs(got - ref).max())}
 
     packed = [x.transpose(0, 2, 1, 3).reshape(1, tokens, heads * head_dims) for x in (q, k, v)]
     for name, masked in (("ort-mha-masked", True), ("ort-mha-unmasked", False)):
@@ -108,7 +111,7 @@ def probe(tokens: int = 1001, heads: int = 8, head_dims: int = 32, threads: int 
             feeds["m"] = keep.astype(np.int32)
         got = sess.run(None, feeds)[0].reshape(1, tokens, heads, head_dims).transpose(0, 2, 1, 3)
         want = ref if masked else _reference(q, k, v, np.ones_like(keep))
-        out[name] = {"ms": median_ms(lambda: sess.run(None, feeds), repeats),
+        out[name] = {"ms": median_ms(functools.partial(sess.run, None, feeds), repeats),
                      "max_err": float(np.abs(got - want).max())}
     return out
 
@@ -156,7 +159,8 @@ def main() -> None:
     p.add_argument("--tokens", type=int, default=1001)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=10)
-    p.add_argument("--kept", type=float, default=0.1, help="share of unmasked keys (default: 0.1, as in the bench scene)")
+    p.add_argument("--kept", type=float, default=0.1,
+                   help="share of unmasked keys (default: 0.1, as in the bench scene)")
     p.add_argument("--artifacts", type=Path, default=None, help="also profile DIR/dreamer_step.onnx")
     a = p.parse_args()
     print(f"masked self-attention, 1 x 8 heads x {a.tokens} tokens x 32, {a.kept:.0%} of the keys kept, "

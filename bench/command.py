@@ -39,7 +39,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "dense occupancy reference, each in its own process (all loaded at once, so the machine needs "
                     "the sum of their IM; they take turns in rounds); the machine's matmul peaks and achieved "
                     "GFLOP/s; sweeps over agent slots, horizon, cached frames and threads. Export the artifacts "
-                    "first: sparseworld export --config paper --random-init --precision int8 --fast-topk 300 --out DIR. "
+                    "first: sparseworld export --config paper --random-init --precision int8 --fast-topk 300 "
+                    "--out DIR. "
                     "--soak N and --fuzz N run the long-run and bad-input benchmarks instead.")
     p.add_argument("--artifacts", type=Path, required=True, help="artifact folder (paper config for the table)")
     p.add_argument("--out", type=Path, required=True, help="report folder (created)")
@@ -239,7 +240,8 @@ def run(args: argparse.Namespace) -> int:
         sweeps = run_sweeps(cfg, args.threads, log=lambda s: print(s, file=sys.stderr))
     flops = stage_flops(cfg)
     report = {"machine": machine, "matmul_peak_gflops": peaks,
-              "matmul_peak_probes_gflops": {"before": before, "rounds": round_probes, "after": after}, "config": cfg.to_dict(),
+               "matmul_peak_probes_gflops": {"before": before, "rounds": round_probes, "after": after},
+               "config": cfg.to_dict(),
               "settings": {"frames": args.frames, "warmup": args.warmup, "rounds": args.rounds,
                            "memory_runs": args.memory_runs,
                            "threads": args.threads, "scene": str(scene), "artifacts": str(args.artifacts),
@@ -250,7 +252,8 @@ def run(args: argparse.Namespace) -> int:
         report["dense_flops_per_step"] = dense_flops(cfg)
     fast_cfg = manifest.fast_config
     report["fast_path_flops"] = stage_flops(fast_cfg) if fast_cfg else None
-    report["roofline"] = roofline(results, flops, report["fast_path_flops"], peaks, bool(bf16_hardware(machine["flags"])))
+    report["roofline"] = roofline(results, flops, report["fast_path_flops"], peaks,
+                                  bool(bf16_hardware(machine["flags"])))
     report["targets"] = targets(report)
     report["wall_minutes"] = (perf_counter() - started) / 60.0  # the whole run, sweeps included
     (args.out / "bench.json").write_text(json.dumps(report, indent=1))
@@ -296,7 +299,8 @@ def targets(report: dict) -> list[dict]:
         add("IGT fast path < 100 ms (aim)", v, v < 100, "ms")
     roof = report["roofline"].get("runtime-fp32", {}).get("dreamer_step")
     if roof:
-        add("fp32 Sparse Dreamer >= 60% of fp32 matmul peak", roof["percent_of_peak"], roof["percent_of_peak"] >= 60, "%")
+        add("fp32 Sparse Dreamer >= 60% of fp32 matmul peak", roof["percent_of_peak"],
+            roof["percent_of_peak"] >= 60, "%")
     for b in ("runtime-fp32", "runtime-fast"):
         if f"{b} / pytorch-eager" in rat:
             v = rat[f"{b} / pytorch-eager"]["IM"]

@@ -1091,7 +1091,7 @@ def run_fuzz(cases: int = 10000, seed: int = 0, artifacts: Path | None = None, o
     step_bases: list[Frame] = []
     if rt is not None:
         fcfg = cfg.frame_config(ground_truth=False)
-        for name, scene in specials[-2:] + specials[:1]:
+        for _, scene in specials[-2:] + specials[:1]:
             for s in keyframe_steps(scene, fcfg)[:12]:
                 step_bases.append(build_frame(scene, int(s), fcfg, NoiseConfig.camera_like(int(s))))
     last: float | None = None
@@ -1234,7 +1234,7 @@ def _run_step_case(case, rng, bases, rt, cfg, last, tally: _Tally):
 
 def _report(tally: _Tally, cases: int, seed: int, counts: Counter, artifacts, cfg, seconds: float) -> dict:
     errors, handled = Counter(), Counter()
-    for target, outcomes in tally.outcomes.items():
+    for outcomes in tally.outcomes.values():
         for kind, n in outcomes.items():
             if kind.startswith(("crash:", "silent:")):
                 continue

@@ -1,6 +1,7 @@
 """The machine a benchmark ran on, and its own limits (matrix-multiply peaks) measured in the same run."""
 from __future__ import annotations
 
+import functools
 import os
 import platform
 from importlib.metadata import version
@@ -82,10 +83,10 @@ def matmul_peaks(threads: int, n: int = 1024) -> dict[str, float]:
             quantize_dynamic(str(fp32), str(int8), **QUANTIZE_OPTIONS)
         for name, path in (("ort_fp32", fp32), ("ort_int8", int8)):
             sess = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
-            out[name] = _best_rate(lambda: sess.run(None, {"a": a}), flops)
+            out[name] = _best_rate(functools.partial(sess.run, None, {"a": a}), flops)
     import torch  # the benchmarks need the training extra (the int8 options come from export/)
     torch.set_num_threads(threads)
     for name, dt in (("torch_fp32", torch.float32), ("torch_bf16", torch.bfloat16)):
         a = torch.randn(n, n, dtype=dt)
-        out[name] = _best_rate(lambda: torch.mm(a, a), flops)
+        out[name] = _best_rate(functools.partial(torch.mm, a, a), flops)
     return out

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import functools
 from pathlib import Path
 
 from sparseworld.bench.proc import peak_rss_mb, reset_peak, rss_mb
@@ -83,7 +84,7 @@ def main() -> None:
         print(f"{name:<22} {mb:9.1f} {mb - prev:7.1f}")
     for i, frame in enumerate(frames):
         if a.stages and i == 0:
-            for stage, start, peak in _stage_peaks(rt.pipeline.runner, lambda: rt.step(frame)):
+            for stage, start, peak in _stage_peaks(rt.pipeline.runner, functools.partial(rt.step, frame)):
                 print(f"  {stage:<18} peak +{peak - start:.1f} MB over the {start:.1f} before its call")
             print(f"frame 1: per-stage peaks above; RSS after it {rss_mb():.1f} MB")
             continue

@@ -49,7 +49,7 @@ def write_report(report: dict, out: Path) -> Path:
         lines += ["Peak memory of each process (MB): " + "; ".join(runs) + ".", ""]
     lines += ["## Every part, every backend", ""]
     rows = []
-    for b, r in res.items():
+    for r in res.values():
         if "error" in r:
             continue
         for part, s in r["latency_ms"].items():

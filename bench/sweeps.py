@@ -7,6 +7,7 @@ warm-up call. Growth exponents are least-squares slopes in log-log space.
 """
 from __future__ import annotations
 
+import functools
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -38,7 +39,7 @@ def _stage_ms(cfg: ModelConfig, folder: Path, threads: int, repeats: int) -> dic
             export_stage(STAGE_CLASSES[stage](cfg).eval(), cfg, path)
         sess = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
         feeds = {k: v.numpy() for k, v in example_inputs(stage, cfg).items()}
-        out[stage] = median_ms(lambda: sess.run(None, feeds), repeats)
+        out[stage] = median_ms(functools.partial(sess.run, None, feeds), repeats)
     return out
 
 

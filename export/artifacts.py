@@ -150,8 +150,8 @@ def _closing_table(data: dict, reports: dict[str, LadderReport]) -> str:
         fmap = rep.forecast_map
         ties = sum(rep.near_ties.values())
         agree += f" ({ties} near-tie plan choices not gated)" if ties else ""
-        lines.append(f"{precision}: rollout drift per step (agents / map, m): {drift}; decisions: {agree}; forecast mAP "
-                     f"{100 * fmap['candidate']:.1f} (PyTorch {100 * fmap['reference']:.1f}); "
+        lines.append(f"{precision}: rollout drift per step (agents / map, m): {drift}; decisions: {agree}; "
+                     f"forecast mAP {100 * fmap['candidate']:.1f} (PyTorch {100 * fmap['reference']:.1f}); "
                      f"{rep.frames} frames -> {'PASS' if rep.passed else 'FAIL'}")
         lines += [f"  FAIL {f}" for f in rep.failures]
     return "\n".join(lines)

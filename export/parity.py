@@ -72,8 +72,8 @@ class ParityReport:
 def compare_step(ref: StepResult, got: StepResult, frame: Frame, step: int) -> ParityRecord:
     """The differences between two runtimes' results for the same frame."""
     am, mm = frame.agents.mask, frame.map.mask
-    agent = [float(np.abs(ref.forecast_agents.anchors[k, am, :2] - got.forecast_agents.anchors[k, am, :2]).max(initial=0))
-             for k in range(ref.forecast_agents.anchors.shape[0])]
+    ra, ga = ref.forecast_agents.anchors, got.forecast_agents.anchors
+    agent = [float(np.abs(ra[k, am, :2] - ga[k, am, :2]).max(initial=0)) for k in range(ra.shape[0])]
     maps = [float(np.abs(ref.forecast_map.points[k, mm] - got.forecast_map.points[k, mm]).max(initial=0))
             for k in range(ref.forecast_map.points.shape[0])]
     motion = float(np.abs(ref.motion_refined.trajs[am] - got.motion_refined.trajs[am]).max(initial=0))
@@ -115,12 +115,14 @@ def write_parity(report: ParityReport, out: Path, setup: dict) -> list[Path]:
              f"**Same ATS selection on {100 * s['same_selection']:.2f}% of frames** (bar: "
              f"{100 * MIN_SAME_SELECTION:.1f}%; {'passed' if s['passed'] else 'FAILED'}).", "",
              "| difference (m) | median | p99 | max |", "|---|---:|---:|---:|",
-             f"| adjusted plan | {fmt(s['plan_m']['median'])} | {fmt(s['plan_m']['p99'])} | {fmt(s['plan_m']['max'])} |",
+             f"| adjusted plan | {fmt(s['plan_m']['median'])} | {fmt(s['plan_m']['p99'])} | "
+             f"{fmt(s['plan_m']['max'])} |",
              f"| refined motion | {fmt(s['motion_m']['median'])} | {fmt(s['motion_m']['p99'])} | "
              f"{fmt(s['motion_m']['max'])} |"]
     for name, key in (("agent centres", "agent_drift_m"), ("map points", "map_drift_m")):
         for k, st in enumerate(s[key]):
-            lines.append(f"| forecast {name}, step {k + 1} | {fmt(st['median'])} | {fmt(st['p99'])} | {fmt(st['max'])} |")
+            lines.append(f"| forecast {name}, step {k + 1} | {fmt(st['median'])} | {fmt(st['p99'])} | "
+                         f"{fmt(st['max'])} |")
     if s["differing"]:
         lines += ["", "Frames selected differently (reference, candidate):", ""]
         lines += [f"- {d['scene']} step {d['step']}: {d['selected'][0]} vs {d['selected'][1]}" for d in s["differing"]]

@@ -277,7 +277,8 @@ def run_ladder(cfg: ModelConfig, reference: StageRunner, candidate: StageRunner,
         if d > max_drift:
             report.failures.append(f"rollout: {what} drift {d:.2e} m at step {cfg.future_steps} > {max_drift} m")
     # task level: forecast mAP with the evaluation harness (reported always, gated for reduced paths)
-    report.forecast_map = {"reference": forecast_map(ref_results, frames), "candidate": forecast_map(got_results, frames)}
+    report.forecast_map = {"reference": forecast_map(ref_results, frames),
+                           "candidate": forecast_map(got_results, frames)}
     loss = 100 * (report.forecast_map["reference"] - report.forecast_map["candidate"])
     if not exact and loss > MAX_MAP_LOSS_POINTS:
         report.failures.append(f"forecast mAP {100 * report.forecast_map['candidate']:.1f} is {loss:.1f} points below "

@@ -67,7 +67,8 @@ class InstanceEncoder(nn.Module):
         self.ego_status = mlp(5, d)
 
     def forward(self, agent_anchor, agent_class, agent_score, map_anchor, map_class, map_score, ego_status):
-        agent = self.agent_anchor(agent_anchor) + self.agent_class(agent_class) + self.agent_score(agent_score[..., None])
+        agent = (self.agent_anchor(agent_anchor) + self.agent_class(agent_class)
+                 + self.agent_score(agent_score[..., None]))
         map_ = self.map_anchor(map_anchor) + self.map_class(map_class) + self.map_score(map_score[..., None])
         ego = self.ego + self.ego_status(ego_status)
         return agent, map_, ego

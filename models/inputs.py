@@ -14,7 +14,8 @@ def torch_dtype(name: str) -> torch.dtype:
     return _TORCH_DTYPES[name]
 
 
-def example_inputs(stage: str, cfg: ModelConfig, batch: int = 1, seed: int = 0, fill: float = 0.5) -> dict[str, torch.Tensor]:
+def example_inputs(stage: str, cfg: ModelConfig, batch: int = 1, seed: int = 0,
+                   fill: float = 0.5) -> dict[str, torch.Tensor]:
     """Random, valid inputs of a stage: masks True with probability ``fill`` (0: all padding)."""
     g = torch.Generator().manual_seed(seed)
     d = dims(cfg, batch)

@@ -49,7 +49,8 @@ class Attention(nn.Module):
         self.heads = heads
         self.q, self.k, self.v, self.out = (nn.Linear(dims, dims) for _ in range(4))
 
-    def forward(self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
+                key_mask: torch.Tensor) -> torch.Tensor:
         b, lq, d = query.shape
         lk = key.shape[1]
         h = self.heads
@@ -141,7 +142,8 @@ def slot_context(ctx: torch.Tensor, ctx_pos: torch.Tensor, ctx_mask: torch.Tenso
             ctx_mask.transpose(1, 2).reshape(b * n, length))
 
 
-def slot_attention(block: AttentionBlock, x: torch.Tensor, pos: torch.Tensor, self_pos: torch.Tensor, context) -> torch.Tensor:
+def slot_attention(block: AttentionBlock, x: torch.Tensor, pos: torch.Tensor, self_pos: torch.Tensor,
+                   context) -> torch.Tensor:
     """Each token ``x [B, N, D]`` attends its own queue: itself, then its slot in every context frame.
 
     ``block``'s math (pre-norm query, keys = token + position, values = token, softmax over

@@ -83,7 +83,8 @@ class PlannerCore(nn.Module):
 
     def forward(self, agent_anchor, agent_feature, agent_score, agent_mask, map_anchor, map_feature, map_score,
                 map_mask, ego_feature, ego_status, ctx_feature, ctx_agent_anchor, ctx_mask):
-        """Returns tokens ``[B, N, D]`` after the layers. ``ctx_*``: ``[B, L, N, D]``, ``[B, L, A, 11]``, ``[B, L, N]``."""
+        """Returns tokens ``[B, N, D]`` after the layers. ``ctx_*``: ``[B, L, N, D]``, ``[B, L, A, 11]``,
+        ``[B, L, N]``."""
         cfg = self.cfg
         b, a, m = agent_anchor.shape[0], cfg.num_agents, cfg.num_map
         d = cfg.embed_dims
@@ -134,7 +135,8 @@ class MotionHead(nn.Module):
 
     def forward(self, feature: torch.Tensor, anchor: torch.Tensor,
                 forecast: tuple[torch.Tensor, torch.Tensor] | None = None):
-        """feature ``[B, A, D]``, anchor ``[B, A, 11]`` -> motion ``[B, A, K, T, 2]`` (ego frame), probabilities ``[B, A, K]``.
+        """feature ``[B, A, D]``, anchor ``[B, A, 11]`` -> motion ``[B, A, K, T, 2]`` (ego frame),
+        probabilities ``[B, A, K]``.
 
         ``forecast``: (trajectories ``[B, A, T, 2]`` in the ego frame, known ``[B, A]``), the
         motion refiner's: each known agent's own forecast takes the place of its least likely

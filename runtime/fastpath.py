@@ -23,7 +23,8 @@ from .manifest import FAST_STAGES
 from .spec import AGENT_ANCHOR_DIM, ANCHOR_VXY, ANCHOR_XY
 
 # the dreamer and FMP outputs with an agent axis (axis 1, per the contracts): expanded to every slot
-_CARRIED = tuple(t.name for stage in FAST_STAGES for t in CONTRACTS[stage].outputs if len(t.shape) > 1 and t.shape[1] == "A")
+_CARRIED = tuple(t.name for stage in FAST_STAGES for t in CONTRACTS[stage].outputs
+                 if len(t.shape) > 1 and t.shape[1] == "A")
 
 
 def gia_carry(anchors: np.ndarray, motion: np.ndarray, dt: float) -> np.ndarray:

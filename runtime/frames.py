@@ -51,7 +51,8 @@ class FrameConfig:
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
                 raise FrameError(f"frame_config.{name}", f"must be an integer >= {low}, got {v!r}")
         if not (isinstance(self.keyframe_dt, numbers.Real) and np.isfinite(self.keyframe_dt) and self.keyframe_dt > 0):
-            raise FrameError("frame_config.keyframe_dt", f"must be a positive number of seconds, got {self.keyframe_dt!r}")
+            raise FrameError("frame_config.keyframe_dt",
+                             f"must be a positive number of seconds, got {self.keyframe_dt!r}")
         for name in ("agent_range", "map_range"):
             r = np.asarray(getattr(self, name), dtype=np.float64)
             if r.shape != (4,) or not np.isfinite(r).all() or not (r[0] < r[1] and r[2] < r[3]):

@@ -16,9 +16,9 @@ from pathlib import Path
 
 from .config import ModelConfig
 from .contracts import CONTRACTS
+from .errors import ArtifactError, SparseWorldError
 
 FAST_STAGES = ("dreamer_step", "future_planner")  # the stages the fast path runs on top-K agent slots
-from .errors import ArtifactError, SparseWorldError
 
 MANIFEST = "manifest.json"
 FORMAT = "sparseworld-artifacts"
@@ -141,6 +141,7 @@ def _check_stages(folder: Path, path: Path, where: str, table: dict, cfg: ModelC
             got = [{k: t.get(k) for k in ("name", "shape", "dtype")} for t in entry.get(side, [])]
             want = [{k: t[k] for k in ("name", "shape", "dtype")} for t in expected[side]]
             if got != want:
-                diff = next(((g, w) for g, w in zip(got, want) if g != w), (got[len(want):] or None, want[len(got):] or None))
+                extra = (got[len(want):] or None, want[len(got):] or None)  # the lists differ in length
+                diff = next(((g, w) for g, w in zip(got, want) if g != w), extra)
                 raise ArtifactError(str(path), f"{where}.{stage}.{side}",
                                     f"differs from this package's contract: manifest {diff[0]}, expected {diff[1]}")

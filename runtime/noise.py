@@ -130,7 +130,8 @@ def detect_agents(truth: Detections, cfg: NoiseConfig, rng: np.random.Generator,
     return merged, int((~kept).sum()), n_fp
 
 
-def detect_map(points: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def detect_map(points: np.ndarray, cfg: NoiseConfig,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Noise on map polylines ``[P, n, 2]``. Returns (points, scores, kept mask)."""
     p = len(points)
     if cfg.is_oracle:

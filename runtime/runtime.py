@@ -149,7 +149,8 @@ class Runtime:
         except FrameError:
             raise  # a timestamp that does not increase: refused before the cache changed
         except RuntimeFault as exc:
-            raise self._faulted(exc)
+            self._faulted(exc)
+            raise
         except Exception as exc:  # a stage failing on checked inputs: typed, and the cache is not trusted
             raise self._faulted(RuntimeFault("frame loop", type(exc).__name__, str(exc))) from exc
         reset = "; ".join(x for x in (self._fault_reset, r.reset) if x) or None

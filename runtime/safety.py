@@ -29,7 +29,8 @@ MIN_HEADING_STEP = 0.2  # metres: shorter steps keep the previous heading
 _PRISM_HEIGHT = 100.0
 
 
-def trajectory_headings(traj: np.ndarray, start: np.ndarray | None = None, start_yaw: np.ndarray | float = 0.0) -> np.ndarray:
+def trajectory_headings(traj: np.ndarray, start: np.ndarray | None = None,
+                        start_yaw: np.ndarray | float = 0.0) -> np.ndarray:
     """Heading at each waypoint of ``traj [..., P, 2]``: the direction from the previous waypoint
     (``start``, default the origin, before the first); a step shorter than MIN_HEADING_STEP keeps
     the previous heading (``start_yaw`` before the first move)."""

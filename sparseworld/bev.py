@@ -38,8 +38,8 @@ def _draw_scene(ax, frame: Frame) -> None:
         ax.plot(pts[:, 0], pts[:, 1], color=_MAP_COLOURS[MAP_CLASSES[c]], lw=1.5)
     a = frame.agents
     for anc, c, sc in zip(a.anchors[a.mask], a.cls[a.mask], a.score[a.mask]):
-        l, w = np.exp(anc[3:5])
-        _box(ax, anc[0], anc[1], np.arctan2(anc[6], anc[7]), l, w,
+        length, width = np.exp(anc[3:5])
+        _box(ax, anc[0], anc[1], np.arctan2(anc[6], anc[7]), length, width,
              color=_AGENT_COLOURS[AGENT_CLASSES[c]], lw=1.0, alpha=float(np.clip(sc, 0.3, 1.0)))
     e = frame.ego
     _box(ax, e.center_offset, 0.0, 0.0, e.size[0], e.size[1], color="black", lw=2.0)
@@ -89,8 +89,8 @@ def draw_step(frame: Frame, result, path: str | Path) -> Path:
             ax.plot(pts[:, 0], pts[:, 1], color="0.6", lw=0.8, alpha=alpha)
         fa = result.forecast_agents
         for anc in fa.anchors[h][fa.mask[h]]:
-            l, w = np.exp(anc[3:5])
-            _box(ax, anc[0], anc[1], np.arctan2(anc[6], anc[7]), l, w, color="tab:purple", lw=0.6, alpha=alpha)
+            length, width = np.exp(anc[3:5])
+            _box(ax, anc[0], anc[1], np.arctan2(anc[6], anc[7]), length, width, color="tab:purple", lw=0.6, alpha=alpha)
     _draw_scene(ax, frame)
     a, motion = frame.agents, result.motion_refined
     for i in np.flatnonzero(a.mask & (a.score >= 0.3)):

@@ -38,7 +38,8 @@ def export_source_digest() -> str:
     roots = {p: Path(importlib.util.find_spec(p).submodule_search_locations[0])
              for p in ("sparseworld.models", "sparseworld.export", "sparseworld.runtime")}
     files = [(p, f) for p in ("sparseworld.models", "sparseworld.export") for f in sorted(roots[p].rglob("*.py"))]
-    files += [("sparseworld.runtime", roots["sparseworld.runtime"] / n) for n in ("contracts.py", "config.py", "spec.py")]
+    files += [("sparseworld.runtime", roots["sparseworld.runtime"] / n)
+              for n in ("contracts.py", "config.py", "spec.py")]
     h = hashlib.sha256()
     for package, f in files:
         h.update(f"{package}/{f.relative_to(roots[package]).as_posix()}\n".encode())

@@ -4,7 +4,8 @@ from __future__ import annotations
 from typing import Sequence
 
 
-def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]], footer: Sequence[object] | None = None) -> str:
+def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]],
+                 footer: Sequence[object] | None = None) -> str:
     """Columns aligned (numbers right, text left), a rule under the header and above the footer."""
     cells = [[_cell(v) for v in r] for r in rows]
     foot = [_cell(v) for v in footer] if footer is not None else None

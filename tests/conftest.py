@@ -71,13 +71,14 @@ def synthetic_scene(agents: list[dict], ego: dict, T: int = 11, dt: float = 0.1,
     def track(tid: str, a: dict) -> dict:
         t = np.arange(T) * dt
         xy = np.asarray(a["xy"], float) + np.outer(t, a.get("v", (0.0, 0.0)))
-        l, w, h = a.get("size", (4.5, 1.9, 1.6))
+        length, width, height = a.get("size", (4.5, 1.9, 1.6))
         return {"type": a.get("type", "VEHICLE"), "metadata": {"type": a.get("type", "VEHICLE"), "object_id": tid},
                 "state": {"position": np.concatenate([xy, np.zeros((T, 1))], 1),
                           "heading": (a.get("yaw", 0.0) + a.get("yaw_rate", 0.0) * t).astype(np.float32),
                           "velocity": np.tile(np.asarray(a.get("v", (0.0, 0.0)), np.float32), (T, 1)),
-                          "valid": np.ones(T, np.float32), "length": np.full((T, 1), l, np.float32),
-                          "width": np.full((T, 1), w, np.float32), "height": np.full((T, 1), h, np.float32)}}
+                          "valid": np.ones(T, np.float32), "length": np.full((T, 1), length, np.float32),
+                          "width": np.full((T, 1), width, np.float32),
+                          "height": np.full((T, 1), height, np.float32)}}
 
     tracks = {"ego": track("ego", ego)}
     tracks.update({f"a{i}": track(f"a{i}", a) for i, a in enumerate(agents)})

@@ -137,7 +137,8 @@ def test_roofline_and_pytorch_note_follow_the_cpu():
     # the note reads the run's pair-by-pair ratios (per-round medians), not the backends' p50s
     def note(flags, **rounds):
         for b, r in rounds.items():
-            results[b]["IGT_p50_per_round"], results[b]["memory_mb"] = r, {"peak_rss": 700.0 if "compile" in b else 200.0}
+            results[b]["IGT_p50_per_round"] = r
+            results[b]["memory_mb"] = {"peak_rss": 700.0 if "compile" in b else 200.0}
         return _pytorch_note({"ratios": ratios(results), "machine": {"flags": flags}})
 
     slow = note(["avx2"], **{"pytorch-compile-bf16": [600.0, 600.0, 600.0], "runtime-fp32": [300.0, 300.0, 300.0]})

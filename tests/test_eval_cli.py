@@ -107,7 +107,8 @@ def test_a_model_method_gets_the_interval_of_its_smallest_forecast_margin(two_sc
     from sparseworld.evaluation.harness import evaluate
     from sparseworld.evaluation.references import constant_velocity, projection
 
-    methods = evaluate([two_scenes], {"projection": projection, "stand-in": constant_velocity}, progress=False)["methods"]
+    predictors = {"projection": projection, "stand-in": constant_velocity}
+    methods = evaluate([two_scenes], predictors, progress=False)["methods"]
     assert methods["stand-in"]["forecast_margin_interval"] == [0.0, 0.0]
     assert "forecast_margin_interval" not in methods["projection"]
 

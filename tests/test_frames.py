@@ -57,7 +57,8 @@ def test_agent_overflow_keeps_the_best_and_counts_the_rest():
     kept = f.agents.track_id[f.agents.mask] - 1
     assert dist[kept].max() <= np.sort(dist)[NUM_AGENT_SLOTS - 1] + 1e-9  # oracle: nearest kept
     noisy = build_frame(scene, 0, noise=NoiseConfig.camera_like())
-    assert noisy.agents.count + noisy.agents.dropped == 950 - noisy.perception.missed_agents + noisy.perception.false_positives
+    perceived = 950 - noisy.perception.missed_agents + noisy.perception.false_positives
+    assert noisy.agents.count + noisy.agents.dropped == perceived
     assert np.all(np.diff(noisy.agents.score[noisy.agents.mask]) <= 0)  # sorted by score
 
 

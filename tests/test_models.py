@@ -107,7 +107,8 @@ def test_map_gia_continues_edge_cut_polylines_into_the_next_patch():
     bent = torch.cat([_line(0.0, 10.0, 0.0, 0.0, 11), _line(10.0, 10.0, 1.0, 9.0, 9)])  # an L up to y = 9
     b = _continued([bent + torch.tensor([10.0, 6.0])], [0.0, 2.0, 0.0])[0]  # ends on the edge y = 15, ego 2 m left
     torch.testing.assert_close(b[-1], torch.tensor([20.0, 15.0]), atol=1e-4, rtol=0)  # grown by the 2 m it moved
-    torch.testing.assert_close(b[10], torch.tensor([20.0, 4.0 + 10 * 21 / 19 - 10.0]), atol=1e-4, rtol=0)  # 21 m, was 19
+    want = torch.tensor([20.0, 4.0 + 10 * 21 / 19 - 10.0])  # 21 m, was 19
+    torch.testing.assert_close(b[10], want, atol=1e-4, rtol=0)
     # continuous: an end just inside the tolerance band grows by a sliver, not by the full reach
     near = _continued([_line(0.0, 29.5 + 1e-3, 0.0, 0.0)], [3.0, 0.0, 0.0])[0]  # 0.499 m from the edge
     assert 0.0 < near[-1, 0].item() - (29.5 + 1e-3 - 3.0) < 0.01
@@ -142,7 +143,10 @@ def _perturb_padding(stage: str, inputs: dict, seed: int) -> dict:
             mask = mask if spec.shape[2] == "N" else mask[:, :, :t.shape[2]]
         else:
             mask = masks[name.split("_")[0]]
-        noise = torch.randint(0, 3, t.shape, generator=g) if t.dtype == torch.int64 else torch.randn(t.shape, generator=g) * 3
+        if t.dtype == torch.int64:
+            noise = torch.randint(0, 3, t.shape, generator=g)
+        else:
+            noise = torch.randn(t.shape, generator=g) * 3
         pad = ~mask.reshape(*mask.shape, *([1] * (t.dim() - mask.dim())))
         out[name] = torch.where(pad, noise.to(t.dtype), t)
     return out

@@ -152,11 +152,13 @@ def test_ats_breaks_scl_ties_by_rule_not_by_rounding():
     close = _straight(4.0) + [0.0, 1.2]  # within theta of a car 1 m right of the centre line
     forecasts = [_parked(6.0, -1.0), _parked(6.0, -1.0)]
     into = _straight(4.0) + [0.0, -1.0]  # refined drives into it
-    sel = select_trajectory({"base": close, "future": close + [0.0, 1e-9], "refined": into}, forecasts, (4.08, 1.85), 0.0)
+    sel = select_trajectory({"base": close, "future": close + [0.0, 1e-9], "refined": into}, forecasts,
+                            (4.08, 1.85), 0.0)
     c = sel.candidates
     assert c["refined"].collides and 0 < c["future"].scl < c["base"].scl < c["future"].scl + SCL_TIE
     assert sel.selected == "base"
-    sel = select_trajectory({"base": close, "future": close + [0.0, 0.05], "refined": into}, forecasts, (4.08, 1.85), 0.0)
+    sel = select_trajectory({"base": close, "future": close + [0.0, 0.05], "refined": into}, forecasts,
+                            (4.08, 1.85), 0.0)
     assert sel.selected == "future"  # 5 cm further away is a real difference
 
 
@@ -305,7 +307,8 @@ def test_fast_path_carries_left_out_slots_at_constant_velocity(tiny_artifacts):
     for j in range(CFG.future_steps):
         np.testing.assert_allclose(r.forecast_agent_anchor[j, left, :2], x + (j + 1) * CFG.dt * v, atol=1e-4)
         np.testing.assert_allclose(r.forecast_agent_anchor[j, left, 6:10], a.anchors[left, 6:10], atol=1e-5)
-        np.testing.assert_array_equal(r.future[j]["next_agent_feature"][0, left], r.base["planner_agent_feature"][0, left])
+        np.testing.assert_array_equal(r.future[j]["next_agent_feature"][0, left],
+                                      r.base["planner_agent_feature"][0, left])
         np.testing.assert_array_equal(r.future[j]["next_agent_score"][0, left], a.score[left])
         assert r.future[j]["features"].shape == (N, D)
 
@@ -339,7 +342,8 @@ def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
     rng = np.random.default_rng(0)
     kept = dropped = 0
     for _ in range(2000):
-        ego = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-3, 3), rng.uniform(1, 6), rng.uniform(0.5, 3)])
+        ego = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-3, 3), rng.uniform(1, 6),
+                        rng.uniform(0.5, 3)])
         agent = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-3, 3), rng.uniform(0.3, 6),
                           rng.uniform(0.3, 3)])
         d, _ = signed_distance(box_object(ego), box_object(agent))
@@ -365,8 +369,8 @@ def test_overlaps_found_by_the_sav_queries_are_fcls_on_every_pair():
     rng = np.random.default_rng(1)
     hits = 0
     for _ in range(40):
-        egos = np.concatenate([rng.uniform(-6, 6, (3, 6, 2)), rng.uniform(-3, 3, (3, 6, 1)), rng.uniform(1, 6, (3, 6, 1)),
-                               rng.uniform(0.5, 3, (3, 6, 1))], -1)
+        egos = np.concatenate([rng.uniform(-6, 6, (3, 6, 2)), rng.uniform(-3, 3, (3, 6, 1)),
+                               rng.uniform(1, 6, (3, 6, 1)), rng.uniform(0.5, 3, (3, 6, 1))], -1)
         agents = np.concatenate([rng.uniform(-8, 8, (6, 9, 2)), rng.uniform(-3, 3, (6, 9, 1)),
                                  rng.uniform(0.3, 6, (6, 9, 2))], -1)
         mask = rng.random((6, 9)) < 0.8

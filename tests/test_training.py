@@ -99,7 +99,8 @@ def test_map_confidence_target_is_the_share_of_chamfer_thresholds_met():
     line = torch.stack([torch.linspace(0.0, 20.0, 5), torch.zeros(5)], -1)  # points 5 m apart
     target = torch.stack([line, line, line])[None]  # [1, 3, 5, 2]
     pts = target + torch.tensor([[0.0], [0.75], [2.0]])[None, :, None, :] * torch.tensor([0.0, 1.0])  # 0, 0.75, 2 m off
-    score, found, valid = torch.full((1, 3), 0.6), torch.ones(1, 3, dtype=torch.bool), torch.ones(1, 3, dtype=torch.bool)
+    score = torch.full((1, 3), 0.6)
+    found, valid = torch.ones(1, 3, dtype=torch.bool), torch.ones(1, 3, dtype=torch.bool)
     _, cls = L.map_forecast_loss(pts, score, target, found, valid, (-30.0, 30.0, -15.0, 15.0), torch.zeros(1, 3))
     quality = torch.tensor([[1.0, 2.0 / 3.0, 0.0]])  # thresholds 0.5, 1, 1.5 m
     assert cls.item() == pytest.approx(L.focal_loss(score, quality, valid).item(), rel=1e-6)
@@ -110,14 +111,13 @@ def test_forecast_losses_mask_and_direction():
     pts = torch.rand(1, 3, 5, 2)
     target = pts.flip(-2).clone()  # the same polylines in the other point order
     target[0, 2] += 10.0  # slot 2 is wrong but not matched
-    found = torch.tensor([[True, True, False]])
+    found, valid = torch.tensor([[True, True, False]]), torch.ones(1, 3, dtype=torch.bool)
     patch, at_ego = (-30.0, 30.0, -15.0, 15.0), torch.zeros(1, 3)
-    reg, cls = L.map_forecast_loss(pts, torch.tensor([[1.0, 1.0, 0.0]]), target, found, torch.ones(1, 3, dtype=torch.bool),
-                                   patch, at_ego)
+    reg, cls = L.map_forecast_loss(pts, torch.tensor([[1.0, 1.0, 0.0]]), target, found, valid, patch, at_ego)
     assert reg.item() == pytest.approx(0.0, abs=1e-5)
     assert cls.item() == pytest.approx(0.0, abs=1e-5)
     shifted = pts + torch.tensor([0.3, 0.4])  # every point 0.5 m off: Chamfer 0.5 m
-    reg, _ = L.map_forecast_loss(shifted, torch.ones(1, 3), pts, found, torch.ones(1, 3, dtype=torch.bool), patch, at_ego)
+    reg, _ = L.map_forecast_loss(shifted, torch.ones(1, 3), pts, found, valid, patch, at_ego)
     assert reg.item() <= 0.5 + 1e-5
     # the part of a prediction outside the true ego's patch is cropped at evaluation: no cost
     line = torch.stack([torch.linspace(0.0, 20.0, 5), torch.zeros(5)], -1)[None, None]  # [1, 1, 5, 2]
@@ -305,7 +305,8 @@ def test_ddp_with_two_processes(cache, tmp_path):
     if torchrun is None:
         pytest.skip("torchrun is not installed next to this python")
     out = tmp_path / "ddp.safetensors"
-    cmd = [torchrun, "--nproc_per_node", "2", "--master_port", "29533", "-m", "sparseworld", "train", "--config", "tiny",
+    cmd = [torchrun, "--nproc_per_node", "2", "--master_port", "29533", "-m", "sparseworld", "train",
+           "--config", "tiny",
            "--data", f"{NUSCENES_0061}@0,1", f"{NGSIM_SCENE}@0", "--val", "--steps", "2", "2", "2", "--batch", "2",
            "--cache", str(cache), "--out", str(out), "--threads", "1", "--no-progress", "--save-every", "0"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

@@ -160,7 +160,8 @@ def match_map(cur: np.ndarray, cur_cls: np.ndarray, cur_mask: np.ndarray, fut: n
     c, f = cur[ci].astype(np.float64), fut[fi].astype(np.float64)
     # candidate pairs: same class and bounding boxes within the match distance
     c_lo, c_hi, f_lo, f_hi = c.min(1), c.max(1), f.min(1), f.max(1)
-    near = ((f_lo[:, None] <= c_hi[None] + MAP_MATCH_DISTANCE) & (c_lo[None] <= f_hi[:, None] + MAP_MATCH_DISTANCE)).all(-1)
+    near = ((f_lo[:, None] <= c_hi[None] + MAP_MATCH_DISTANCE)
+            & (c_lo[None] <= f_hi[:, None] + MAP_MATCH_DISTANCE)).all(-1)
     g_idx, s_idx = np.nonzero(near & (fut_cls[fi][:, None] == cur_cls[ci][None, :]))
     if len(g_idx) == 0:
         return []

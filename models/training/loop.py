@@ -323,8 +323,9 @@ class Objective(nn.Module):
             logs["plan_reg"], logs["plan_cls"] = L.plan_loss(base["plan"], base["plan_score"], batch["command"],
                                                              batch["ego_future"], batch["ego_future_mask"])
             logs["plan_status"] = L.status_loss(base["plan_status"], status_target)
-            loss = (w.motion_reg * logs["motion_reg"] + w.motion_cls * logs["motion_cls"] + w.plan_reg * logs["plan_reg"]
-                    + w.plan_cls * logs["plan_cls"] + w.plan_status * logs["plan_status"])
+            loss = (w.motion_reg * logs["motion_reg"] + w.motion_cls * logs["motion_cls"]
+                    + w.plan_reg * logs["plan_reg"] + w.plan_cls * logs["plan_cls"]
+                    + w.plan_status * logs["plan_status"])
             return loss, logs, features
         streams, rows, records = host
         push_history(streams, rows, records, features, cfg, seed=True)

@@ -156,7 +156,8 @@ def forecast_boxes(current_anchor: torch.Tensor, forecast_anchor: torch.Tensor, 
     return torch.stack(steps, 1)
 
 
-def motion_boxes(motion: torch.Tensor, motion_score: torch.Tensor, anchor: torch.Tensor, plan_steps: int) -> torch.Tensor:
+def motion_boxes(motion: torch.Tensor, motion_score: torch.Tensor, anchor: torch.Tensor,
+                 plan_steps: int) -> torch.Tensor:
     """Agent boxes ``[B, P, A, 5]`` along each agent's best motion mode (as ``runtime.selection.forecast_boxes``):
     ``motion [B, A, K, T, 2]``, ``motion_score [B, A, K]``, ``anchor [B, A, 11]``; heading along the motion."""
     best = motion_score.argmax(-1)  # [B, A]

@@ -105,8 +105,9 @@ class DetectionAccumulator:
         """mAP, TP errors and NDS; ``frames``: score these frames instead of all (``FrameStore.gather``)."""
         npos_all, (cls, score, tp, err) = self.store.gather(frames)
         k_tp = DIST_THRESHOLDS.index(TP_THRESHOLD)
-        out: dict = {"num_gt": {}, "num_pred": {}, "AP": {}, "class_errors": {}, "skipped": []}
-        for name, o, npos in ranked_by_class(DETECTION_CLASSES, npos_all, cls, score, out):
+        ranked, counts = ranked_by_class(DETECTION_CLASSES, npos_all, cls, score)
+        out: dict = {**counts, "AP": {}, "class_errors": {}}
+        for name, o, npos in ranked:
             conf = ranked_confidence(score[o])
             out["AP"][name] = {str(th): average_precision(pr_curve(tp[o, k], conf, npos)[0])
                                for k, th in enumerate(DIST_THRESHOLDS)}

@@ -76,8 +76,9 @@ class MapAccumulator:
     def result(self, frames: np.ndarray | None = None) -> dict:
         """AP per class and mAP; ``frames``: score these frames instead of all (``FrameStore.gather``)."""
         npos_all, (cls, score, tp) = self.store.gather(frames)
-        out: dict = {"num_gt": {}, "num_pred": {}, "AP": {}, "skipped": []}
-        for name, o, npos in ranked_by_class(MAP_CLASSES, npos_all, cls, score, out):
+        ranked, counts = ranked_by_class(MAP_CLASSES, npos_all, cls, score)
+        out: dict = {**counts, "AP": {}}
+        for name, o, npos in ranked:
             per = {str(th): area_ap(tp[o, k], npos) for k, th in enumerate(CHAMFER_THRESHOLDS)}
             out["AP"][name] = {**per, "mean": float(np.mean(list(per.values())))}
         out["mAP"] = float(np.mean([ap["mean"] for ap in out["AP"].values()])) if out["AP"] else None

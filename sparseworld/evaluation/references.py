@@ -1,8 +1,8 @@
 """Reference predictors that need no model: copy & paste, projection, constant velocity.
 
 Each takes a :class:`Frame` and returns a :class:`Prediction` (current ego frame, see
-``runtime/predictions.py``); ``t`` is the frame's time, ``T_h`` the TRUE ego pose at ``t + h`` (``frame.gt.ego_future``), which
-the references use by definition.
+``runtime/predictions.py``); ``t`` is the frame's time, ``T_h`` the TRUE ego pose at ``t + h``
+(``frame.gt.ego_future``), which the references use by definition.
 
 - ``copy-paste``: the 0 s instances reused at every future time as the ego sees them, i.e.
   at the same place relative to the ego: carried along by ``T_h``. No motion, no plan.

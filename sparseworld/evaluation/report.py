@@ -99,7 +99,8 @@ def _targets_section(found: list[dict]) -> list[str]:
     if not found:
         return []
     lines = ["## Targets", "", "| method | target | passed | detail |", "|---|---|---|---|"]
-    lines += [f"| {t['method']} | {t['target']} | {'yes' if t['passed'] else '**no**'} | {t['detail']} |" for t in found]
+    lines += [f"| {t['method']} | {t['target']} | {'yes' if t['passed'] else '**no**'} | {t['detail']} |"
+              for t in found]
     return lines + [""]
 
 

@@ -7,7 +7,7 @@ its interval (``bootstrap.py``). ``ranked_by_class`` walks the gathered rows cla
 """
 from __future__ import annotations
 
-from typing import Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -32,16 +32,17 @@ class FrameStore:
         return counts, [np.concatenate([e] + [r[k] for _, r in chosen]) for k, e in enumerate(self._empty)]
 
 
-def ranked_by_class(classes: Sequence[str], npos: np.ndarray, cls: np.ndarray, score: np.ndarray,
-                    out: dict) -> Iterator[tuple[str, np.ndarray, int]]:
-    """For each class with ground truth: (name, its predictions' rows by descending score, its
-    ground-truth count), the AP loop of ``detection.py`` and ``mapping.py``. As the iteration
-    proceeds it records every class's counts in ``out["num_gt"]`` and ``out["num_pred"]`` and
-    the classes without ground truth in ``out["skipped"]``, so ``out`` is complete once it ends."""
+def ranked_by_class(classes: Sequence[str], npos: np.ndarray, cls: np.ndarray,
+                    score: np.ndarray) -> tuple[list[tuple[str, np.ndarray, int]], dict]:
+    """The AP loop's input of ``detection.py`` and ``mapping.py``: for each class with ground
+    truth (name, its predictions' rows by descending score, its ground-truth count), and the
+    counts of every class (``num_gt``, ``num_pred``; ``skipped``: the classes without ground truth)."""
+    ranked, counts = [], {"num_gt": {}, "num_pred": {}, "skipped": []}
     for c, name in enumerate(classes):
         sel = np.flatnonzero(cls == c)
-        out["num_gt"][name], out["num_pred"][name] = int(npos[c]), len(sel)
+        counts["num_gt"][name], counts["num_pred"][name] = int(npos[c]), len(sel)
         if npos[c] == 0:
-            out["skipped"].append(name)
-            continue
-        yield name, sel[np.argsort(-score[sel], kind="stable")], int(npos[c])
+            counts["skipped"].append(name)
+        else:
+            ranked.append((name, sel[np.argsort(-score[sel], kind="stable")], int(npos[c])))
+    return ranked, counts

@@ -98,7 +98,8 @@ def _count(metrics: dict, key: str, what: str) -> str:
     return f"n = {metrics[key]} {what}" if key in metrics else ""
 
 
-_PLAN_TARGETS = {"refined": "the planning refiner (trained with SCL)", "selected": "the ATS-selected plan (SCL at inference)"}
+_PLAN_TARGETS = {"refined": "the planning refiner (trained with SCL)",
+                 "selected": "the ATS-selected plan (SCL at inference)"}
 
 
 def _planning(name: str, plan: dict, cand: str) -> dict:
