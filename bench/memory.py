@@ -2,9 +2,11 @@
 
 Resident memory (MB) after each phase of the benchmark's runtime process (``bench/worker.py``):
 the interpreter, the imports (numpy, onnxruntime, python-fcl, the runtime), the stage sessions,
-the scene and its frames, then per frame the peak above the memory before it (``VmHWM``, reset
-through ``/proc/self/clear_refs``) and what stays after it; last, glibc's heap (``mallinfo2``):
-what it holds from the system and how much of that is in use (the rest is freed memory it keeps
+the scene and its frames (``--eager``: the benchmark's PyTorch eager process instead, whose
+imports add torch and whose stages are the ``models/`` modules the artifacts came from), then
+per frame the peak above the memory before it (``VmHWM``, reset through
+``/proc/self/clear_refs``) and what stays after it; last, glibc's heap (``mallinfo2``): what it
+holds from the system and how much of that is in use (the rest is freed memory it keeps
 resident). Linux and glibc only.
 
 ``--stages``: also each stage call's peak above the memory before it, in the first frame. With
@@ -58,24 +60,33 @@ def _stage_peaks(runner, frame_step) -> list[tuple[str, float, float]]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artifacts", type=Path, required=True, help="an export folder (e.g. out/paper)")
-    p.add_argument("--fast", action="store_true", help="the fast path (int8 + top-K) instead of fp32")
-    p.add_argument("--arena", default="shared", help="runtime.sessions.ARENA_MODES: shared (default), off, session")
+    kind = p.add_mutually_exclusive_group()
+    kind.add_argument("--fast", action="store_true", help="the fast path (int8 + top-K) instead of fp32")
+    kind.add_argument("--eager", action="store_true", help="the PyTorch eager process (fp32) instead of the runtime")
+    p.add_argument("--arena", default=None, help="runtime.sessions.ARENA_MODES: shared (default), off, session")
     p.add_argument("--frames", type=int, default=4)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--scene", type=Path, default=None, help="default: the benchmark's scene-0061")
     p.add_argument("--stages", action="store_true", help="each stage call's peak in the first frame, too")
     a = p.parse_args()
+    if a.eager and a.arena is not None:
+        p.error("--arena is the runtime's; the PyTorch eager process has no onnxruntime arena")
     rows = [("interpreter", rss_mb())]
     import fcl  # noqa: F401
     import numpy  # noqa: F401
     import onnxruntime  # noqa: F401
 
-    from sparseworld.bench.worker import default_scene, frames_for
+    if a.eager:
+        import torch  # noqa: F401
+    from sparseworld.bench.worker import default_scene, frames_for, make_runtime
     from sparseworld.runtime.runtime import Runtime
     rows.append(("imports", rss_mb()))
-    rt = Runtime.from_artifacts(a.artifacts, threads=a.threads, precision="int8" if a.fast else "fp32",
-                                arena=a.arena, fast_path=a.fast)
-    rows.append(("sessions", rss_mb()))
+    if a.eager:
+        rt = make_runtime("pytorch-eager", a.artifacts, a.threads)
+    else:
+        rt = Runtime.from_artifacts(a.artifacts, threads=a.threads, precision="int8" if a.fast else "fp32",
+                                    arena=a.arena or "shared", fast_path=a.fast)
+    rows.append(("stages (PyTorch)" if a.eager else "sessions", rss_mb()))
     frames = frames_for(rt.cfg, a.scene or default_scene(), a.frames)
     rt.reset()
     rows.append(("scene and frames", rss_mb()))

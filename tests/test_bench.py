@@ -51,6 +51,17 @@ def test_memory_probe_reports_every_phase(tiny_artifacts):
     assert len(frames) == 2 and all(float(peak) >= float(before) for peak, _, before in frames)
     held, used = map(float, re.search(r"glibc heap: ([\d.]+) MB held, ([\d.]+) in use", out.stdout).groups())
     assert held >= used > 0
+    # the PyTorch eager process, phase by phase: torch is among its imports
+    eager = subprocess.run([sys.executable, "-m", "sparseworld.bench.memory", "--artifacts", str(tiny_artifacts[0]),
+                            "--frames", "1", "--threads", "1", "--eager"], capture_output=True, text=True, timeout=300)
+    assert eager.returncode == 0, eager.stderr
+    imports = {o: float(re.search(r"^imports\s+(\d+\.\d)", o, re.M).group(1)) for o in (out.stdout, eager.stdout)}
+    assert imports[eager.stdout] > imports[out.stdout] + 50  # torch alone is far more than 50 MB
+    assert re.search(r"^stages \(PyTorch\)\s+\d+\.\d\s+\d+\.\d$", eager.stdout, re.M), eager.stdout
+    assert len(re.findall(r"^frame 1: peak ", eager.stdout, re.M)) == 1
+    bad = subprocess.run([sys.executable, "-m", "sparseworld.bench.memory", "--artifacts", str(tiny_artifacts[0]),
+                          "--eager", "--arena", "off"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--arena is the runtime's" in bad.stderr
 
 
 def test_memory_probe_reports_each_stage_call_of_the_first_frame(tiny_artifacts):
