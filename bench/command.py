@@ -51,7 +51,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rounds", type=int, default=4,
                    help="the timed frames come in this many rounds, every backend taking its turn in each "
                         "(the order rotating); IGT ratios are medians over the rounds' ratios (default 4)")
-    p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
+    p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2; --soak runs 1)")
     p.add_argument("--memory-runs", type=int, default=3,
                    help="IM is the median peak of this many processes per backend: the timed one, then the "
                         "others one at a time, each running the same warm-up and frames (a process's peak "

@@ -7,7 +7,7 @@
 2. **Rollout**: the whole frame loop run by both backends from the same frames; drift of
    forecast agent centres and map points per rollout step, in metres.
 3. **Decisions**: the selected motion mode of every agent (baseline and refined) and the
-   selected ego plan mode (base and refined) agree frame by frame.
+   selected ego plan mode (base, refined and each rollout step's) agree frame by frame.
 
 fp32 is gated exactly on all three. Reduced paths (int8, the top-K fast path) are gated at
 task level: rollout drift, plan-mode agreement on the frames where the reference's choice

@@ -48,7 +48,7 @@ FORECAST_STEPS = 4  # future instance frames: 0.5 .. 2.0 s
 
 # Driving commands, in VAD's one-hot order.
 COMMANDS = ("right", "left", "straight")
-# A command turns when the ego's lateral offset at the end of its future exceeds this (VAD).
+# A command turns when the ego's lateral offset at the end of its future reaches this (VAD).
 COMMAND_LATERAL_THRESHOLD = 2.0
 
 # The nuScenes ego pose is the rear axle; the box centre lies this far ahead of it

@@ -18,8 +18,9 @@ from sparseworld.paths import cache_dir, export_source_digest, shipped_checkpoin
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="the main job: export the shipped model, run it on the shipped scenes, summarise",
-        description="Export the shipped trained checkpoint (cached under $SPARSEWORLD_CACHE or ~/.cache/"
-                    "sparseworld and reused while it matches), stream the shipped nuScenes-mini scenes through "
+        description="Export the shipped trained checkpoint (cached under $SPARSEWORLD_CACHE, else "
+                    "$XDG_CACHE_HOME/sparseworld or ~/.cache/sparseworld, and reused while it matches), stream the "
+                    "shipped nuScenes-mini scenes through "
                     "the torch-free runtime, and print per-stage latency, trajectory-selection choices, collisions "
                     "avoided and the paths of the pictures.")
     p.add_argument("--scenes", type=Path, nargs="+", default=None,

@@ -17,7 +17,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Export the five stages (baseline head, Sparse Dreamer step, Future Motion Planner, motion "
                     "refiner, planning refiner) to one ONNX graph each, check every graph (onnx.checker, static "
                     "shapes, no control flow), run the validation ladder against PyTorch on frames of the "
-                    "shipped scenes (per-stage parity, 4-step rollout drift, decisions) and write manifest.json "
+                    "shipped scenes (per-stage parity, f-step rollout drift, decisions) and write manifest.json "
                     "only if everything passed. Exit status 1 on any failure.",
         epilog="examples:\n  sparseworld export --out out/artifacts                       # the shipped small model\n"
                "  sparseworld export --config paper --random-init --out out/paper --precision int8 --fast-topk 300")

@@ -26,7 +26,7 @@ def shipped_checkpoint(config: str = "small") -> Path:
 
 
 def cache_dir() -> Path:
-    """Where derived artifacts are cached: $SPARSEWORLD_CACHE, else ~/.cache/sparseworld."""
+    """Where derived artifacts are cached: $SPARSEWORLD_CACHE, else $XDG_CACHE_HOME (default ~/.cache)/sparseworld."""
     env = os.environ.get("SPARSEWORLD_CACHE")
     return Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sparseworld"
 

@@ -10,11 +10,15 @@ from sparseworld.paths import shipped_scenes
 from sparseworld.runtime.scenes import read_pickle
 
 # Source prepended to a subprocess's code to make `import torch` fail there.
+# Prepended to a subprocess's code: torch cannot be imported, and every attempt is recorded in
+# BLOCKED (an import tried and swallowed by ``except ImportError`` is caught too).
 BLOCK_TORCH = """
 import importlib.abc, sys
+BLOCKED = []
 class BlockTorch(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name == "torch" or name.startswith("torch."):
+            BLOCKED.append(name)
             raise ImportError("torch is made unimportable for this test")
 sys.meta_path.insert(0, BlockTorch())
 """

@@ -48,7 +48,9 @@ def test_memory_probe_reports_every_phase(tiny_artifacts):
     for phase in ("interpreter", "imports", "sessions", "scene and frames"):
         assert re.search(rf"^{phase}\s+\d+\.\d\s+\d+\.\d$", out.stdout, re.M), (phase, out.stdout)
     frames = re.findall(r"^frame \d: peak ([\d.]+) MB \(\+([\d.]+) over the ([\d.]+) before it\)", out.stdout, re.M)
-    assert len(frames) == 2 and all(float(peak) >= float(before) for peak, _, before in frames)
+    assert len(frames) == 2
+    for peak, added, before in frames:  # the peak is the memory before the frame plus what it added
+        assert float(added) >= 0 and float(peak) == pytest.approx(float(before) + float(added), abs=0.15)
     held, used = map(float, re.search(r"glibc heap: ([\d.]+) MB held, ([\d.]+) in use", out.stdout).groups())
     assert held >= used > 0
     # the PyTorch eager process, phase by phase: torch is among its imports

@@ -185,7 +185,8 @@ def test_motion_metrics_of_resampled_frames():
     motion_case(np.zeros((2, 1, MOTION_STEPS, 2)), acc=acc)  # frame 0: exact
     motion_case(np.full((2, 1, MOTION_STEPS, 2), 3.0), acc=acc)  # frame 1: 4.2 m off, misses
     assert len(acc.store) == 2 and acc.result([0, 1]) == acc.result()
-    assert 0.0 < acc.result()["car"]["MR"] < 1.0  # a running mean along the recall curve, not 0.5
+    mr = acc.result()["car"]["MR"]  # a running mean along the recall curve, not the plain share 0.5
+    assert 0.0 < mr < 1.0 and mr != pytest.approx(0.5, abs=1e-3)
     twice = acc.result(np.array([1, 1]))["car"]
     assert twice["MR"] == 1.0 and twice["num_gt"] == 4 and twice["EPA"] == 0.0
     assert acc.result([0])["car"]["MR"] == 0.0

@@ -147,8 +147,9 @@ def test_noise_is_reported(nuscenes):
 
 def test_keyframes_are_2hz_and_bad_steps_are_refused(nuscenes):
     steps = keyframe_steps(nuscenes)
-    assert (np.diff(nuscenes.ts[steps]) == pytest.approx(0.5))
-    assert len(keyframe_steps(nuscenes, offset=3)) > 0
+    assert len(steps) > 30 and (np.diff(nuscenes.ts[steps]) == pytest.approx(0.5))
+    shifted = keyframe_steps(nuscenes, offset=3)
+    assert shifted[0] == steps[0] + 3 and (np.diff(shifted) == steps[1] - steps[0]).all()
     with pytest.raises(FrameError, match="offset: must be in"):
         keyframe_steps(nuscenes, offset=5)
     with pytest.raises(FrameError, match="step: .*outside"):

@@ -22,11 +22,13 @@ except ImportError:
     pass
 else:
     raise SystemExit("the torch blocker does not work")
+assert BLOCKED == ["torch"]
+BLOCKED.clear()
 import sparseworld.runtime as rt
 from sparseworld.runtime.frames import build_frame
 from sparseworld.runtime.noise import NoiseConfig
 frame = build_frame(rt.load_scene({str(NUSCENES_0061)!r}), 50, noise=NoiseConfig.camera_like())
-assert "torch" not in sys.modules
+assert not BLOCKED, f"torch imports tried: {{BLOCKED}}"
 print("agents", frame.agents.count)
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -46,7 +48,9 @@ except ImportError:
     raise
 except Exception as exc:
     assert "dense.onnx" in str(exc), exc
-assert "torch" not in sys.modules
+else:
+    raise SystemExit("load_dense did not fail on a missing dense.onnx")
+assert not BLOCKED, f"torch imports tried: {BLOCKED}"
 print("ok")
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -91,8 +95,11 @@ try:
     main(["--help"])
 except SystemExit as done:
     assert done.code == 0
+else:
+    raise SystemExit("--help did not exit")
 assert main(["data", "check", {str(NUSCENES_0061.parent)!r}, "--quiet"]) == 0
 assert not any(m.split(".")[0] in ("torch", "onnx", "matplotlib") for m in sys.modules)
+assert not BLOCKED, f"imports tried: {{BLOCKED}}"
 print("ok")
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)

@@ -99,8 +99,8 @@ _FAULTS = {  # name: (mutation of a frame whose slots 0 and 1 hold tracks 7 and 
         r"agents\.anchors\.x: nan in occupied slot"),
     "inf_velocity": (lambda f: f.agents.anchors.__setitem__((_occupied(f), 8), np.inf),
         r"agents\.anchors\.vx: inf"),
-    "zero_size": (lambda f: f.agents.anchors.__setitem__((_occupied(f), 3), -np.inf),
-        r"agents\.anchors\.log_l"),
+    "tiny_size": (lambda f: f.agents.anchors.__setitem__((_occupied(f), 3), np.log(1e-3)),  # finite, 1 mm
+        r"agents\.anchors\.log_l: -6\.9\d* in occupied slot \d+: log size outside \[ln 0\.01, ln 100\]"),
     "huge_size": (lambda f: f.agents.anchors.__setitem__((_occupied(f), 4), 30.0),
         r"agents\.anchors\.log_w: .*outside"),
     "bad_sincos": (lambda f: f.agents.anchors.__setitem__((_occupied(f), slice(6, 8)), 0.0),
@@ -112,7 +112,7 @@ _FAULTS = {  # name: (mutation of a frame whose slots 0 and 1 hold tracks 7 and 
     "huge_coordinate": (lambda f: f.agents.anchors.__setitem__((_occupied(f), 1), 2 * MAX_POSITION),
         r"agents\.anchors\.y: .*outside"),
     "nan_score": (lambda f: f.agents.score.__setitem__(_occupied(f), np.nan),
-        r"agents\.score"),
+        r"agents\.score: nan in occupied slot \d+: must be a confidence in \[0, 1\]"),
     "anchors_float64": (lambda f: _set(f.agents, "anchors", f.agents.anchors.astype(np.float64)),
         r"agents\.anchors: dtype float64, expected float32"),
     "anchors_shape": (lambda f: _set(f.agents, "anchors", f.agents.anchors[:, :10].copy()),
@@ -128,7 +128,7 @@ _FAULTS = {  # name: (mutation of a frame whose slots 0 and 1 hold tracks 7 and 
     "map_points_per_line": (lambda f: _set(f.map, "points", np.zeros((CFG.num_map, 7, 2), np.float32)),
         r"map\.points: shape \[16, 7, 2\]"),
     "map_class": (lambda f: f.map.cls.__setitem__(int(np.flatnonzero(f.map.mask)[0]), 3),
-        r"map\.cls"),
+        r"map\.cls: 3 in occupied slot \d+: class outside \[0, 2\]"),
     "nan_pose": (lambda f: f.ego.pose.__setitem__(0, np.nan),
         r"ego\.pose\.x: non-finite"),
     "heading_far_outside": (lambda f: f.ego.pose.__setitem__(2, 57.3),
@@ -138,7 +138,7 @@ _FAULTS = {  # name: (mutation of a frame whose slots 0 and 1 hold tracks 7 and 
     "zero_ego_size": (lambda f: f.ego.size.__setitem__(0, 0.0),
         r"ego\.size\.length: 0 m outside"),
     "negative_ego_size": (lambda f: f.ego.size.__setitem__(1, -1.8),
-        r"ego\.size\.width"),
+        r"ego\.size\.width: -1\.8 m outside \[0\.01, 100\] m"),
     "command_outside": (lambda f: _set(f.ego, "command", 3),
         r"ego\.command: 3 outside \[0, 2\] \(0: right, 1: left, 2: straight\)"),
     "command_float": (lambda f: _set(f.ego, "command", 1.0),
@@ -146,7 +146,7 @@ _FAULTS = {  # name: (mutation of a frame whose slots 0 and 1 hold tracks 7 and 
     "nan_timestamp": (lambda f: _set(f, "timestamp", float("nan")),
         r"timestamp: non-finite"),
     "huge_speed": (lambda f: _set(f.ego, "velocity", np.array([1e4, 0.0])),
-        r"ego\.velocity: speed"),
+        r"ego\.velocity: speed 10000 m/s above 100 m/s"),
 }
 
 

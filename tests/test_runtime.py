@@ -194,7 +194,7 @@ scene = load_scene({str(NUSCENES_0061)!r})
 for s in keyframe_steps(scene)[:3]:
     r = rt.step(build_frame(scene, int(s), rt.cfg.frame_config(ground_truth=False)))
     assert np.isfinite(r.plan).all() and np.isfinite(r.forecast_agents.anchors).all()
-assert "torch" not in sys.modules
+assert not BLOCKED, f"torch imports tried: {{BLOCKED}}"
 print("ok", r.selection.selected)
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -322,6 +322,7 @@ def test_fcl_objects_are_reused_from_frame_to_frame():
     pool = BoxPool()
     first = select_trajectory(cands, forecasts, (4.08, 1.85), 0.0, pool=pool)
     size = len(pool._items)
+    assert size > 0  # the selection made its fcl objects in the pool
     for _ in range(3):
         again = select_trajectory(cands, forecasts, (4.08, 1.85), 0.0, pool=pool)
     assert len(pool._items) == size  # no new fcl objects after the first frame

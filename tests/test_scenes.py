@@ -104,6 +104,9 @@ def test_zero_velocities_at_track_ends_are_repaired(raw):
     i = scene.sdc_index
     # the shipped velocities are central differences; the repair uses one-sided ones at the ends
     np.testing.assert_allclose(scene.velocity[i, [0, -1]], ref.velocity[i, [0, -1]], atol=0.3)
+    p, ts = scene.position[i, :, :2], scene.ts
+    np.testing.assert_allclose(scene.velocity[i, 0], (p[1] - p[0]) / (ts[1] - ts[0]), atol=1e-5)
+    np.testing.assert_allclose(scene.velocity[i, -1], (p[-1] - p[-2]) / (ts[-1] - ts[-2]), atol=1e-5)
     assert np.linalg.norm(scene.velocity[i, 0]) > 1.0
     assert any("track ends" in n for n in scene.notes)
 

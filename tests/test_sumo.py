@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("libsumo")
 pytest.importorskip("sumo")
 
-from sparseworld.runtime.scenes import read_pickle  # noqa: E402
+from sparseworld.runtime.scenes import load_scene, read_pickle  # noqa: E402
 from sparseworld.sumo import generate_scenes  # noqa: E402
 
 T = 200
@@ -140,9 +140,8 @@ def test_same_seed_same_bytes(generated, tmp_path):
 
 
 def test_loads_with_the_runtime_loader(generated):
-    scenes_mod = pytest.importorskip("sparseworld.runtime.scenes")
     for path in generated[1]:
-        scene = scenes_mod.load_scene(path)
+        scene = load_scene(path)
         assert scene.position.shape[1] == T and scene.valid[scene.sdc_index].all()
 
 

@@ -108,7 +108,8 @@ def test_map_confidence_target_is_the_share_of_chamfer_thresholds_met():
 
 
 def test_forecast_losses_mask_and_direction():
-    pts = torch.rand(1, 3, 5, 2)
+    line = torch.stack([torch.linspace(0.0, 20.0, 5), torch.zeros(5)], -1)  # points 5 m apart
+    pts = torch.stack([line, line + torch.tensor([0.0, 5.0]), line + torch.tensor([0.0, 10.0])])[None]  # [1, 3, 5, 2]
     target = pts.flip(-2).clone()  # the same polylines in the other point order
     target[0, 2] += 10.0  # slot 2 is wrong but not matched
     found, valid = torch.tensor([[True, True, False]]), torch.ones(1, 3, dtype=torch.bool)
@@ -118,7 +119,7 @@ def test_forecast_losses_mask_and_direction():
     assert cls.item() == pytest.approx(0.0, abs=1e-5)
     shifted = pts + torch.tensor([0.3, 0.4])  # every point 0.5 m off: Chamfer 0.5 m
     reg, _ = L.map_forecast_loss(shifted, torch.ones(1, 3), pts, found, valid, patch, at_ego)
-    assert reg.item() <= 0.5 + 1e-5
+    assert reg.item() == pytest.approx(0.5, abs=1e-5)
     # the part of a prediction outside the true ego's patch is cropped at evaluation: no cost
     line = torch.stack([torch.linspace(0.0, 20.0, 5), torch.zeros(5)], -1)[None, None]  # [1, 1, 5, 2]
     longer = torch.stack([torch.linspace(0.0, 40.0, 9), torch.zeros(9)], -1)[None, None, [0, 2, 4, 6, 8]]
