@@ -4,6 +4,7 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sparseworld.paths import shipped_scenes
@@ -27,6 +28,13 @@ SCENES = shipped_scenes()
 NUSCENES = SCENES / "nuscenes-mini"
 NGSIM_TRAIN = SCENES / "ngsim" / "train"
 NUSCENES_0061 = NUSCENES / "sd_nuscenes_scene-0061.pkl"
+
+
+def distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Distances ``[n]`` of points ``[n, 2]`` to the polyline ``[q, 2]`` (closed form, for checks)."""
+    a, ab = line[:-1], line[1:] - line[:-1]
+    t = np.clip(((points[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(points[:, None] - (a + t[..., None] * ab), axis=-1).min(-1)
 
 
 @pytest.fixture(scope="session")
@@ -70,7 +78,6 @@ def synthetic_scene(agents: list[dict], ego: dict, T: int = 11, dt: float = 0.1,
     "size": (l, w, h)}``; positions advance by v * dt per step; headings stay constant
     unless ``"yaw_rate"`` is given.
     """
-    import numpy as np
 
     def track(tid: str, a: dict) -> dict:
         t = np.arange(T) * dt

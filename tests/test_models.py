@@ -276,10 +276,13 @@ def test_baseline_head_on_a_real_nuscenes_frame():
     assert valid.sum() == frame.agents.count > 20
     for v in out.values():
         assert torch.isfinite(v).all()
-    # motion starts near each agent (the anchors are local offsets from the agent's centre)
-    start = out["motion"][0, valid][:, :, 0]  # first step of every mode
-    centre = torch.from_numpy(frame.agents.anchors[frame.agents.mask, :2])[:, None]
-    assert (start - centre).norm(dim=-1).max() < 20
+    # untrained, the motion is each mode anchor rotated into the agent's heading, from its centre
+    anchor = torch.from_numpy(frame.agents.anchors)[valid]
+    s, c = anchor[:, 6, None, None], anchor[:, 7, None, None]
+    modes = head.motion.anchors
+    x, y = modes[None, ..., 0], modes[None, ..., 1]
+    torch.testing.assert_close(out["motion"][0, valid], torch.stack([c * x - s * y, s * x + c * y], -1)
+                               + anchor[:, None, None, 0:2])
     torch.testing.assert_close(out["motion_score"][0, valid].sum(-1), torch.ones(int(valid.sum())))
     assert out["action"].shape == (1, 2 + 2 * cfg.plan_steps + cfg.num_commands)
     assert out["action"][0, -cfg.num_commands:].argmax() == frame.ego.command

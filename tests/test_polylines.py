@@ -3,15 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from conftest import distance_to_polyline
+
 from sparseworld.runtime.polylines import clip_polylines, resample_pieces
-
-
-def _distance_to_polyline(p, line):
-    a, b = line[:-1], line[1:]
-    d = b - a
-    t = np.clip(((p[:, None] - a) * d).sum(-1) / (d * d).sum(-1), 0, 1)
-    proj = a + t[..., None] * d
-    return np.linalg.norm(p[:, None] - proj, axis=-1).min(axis=1)
 
 
 def test_resampled_polyline_stays_on_the_original_line():
@@ -20,7 +14,7 @@ def test_resampled_polyline_stays_on_the_original_line():
     start, end, piece, _ = clip_polylines(line, np.array([0, 15]), (-1e6, 1e6, -1e6, 1e6))
     pts, length = resample_pieces(start, end, piece, 20)
     assert pts.shape == (1, 20, 2)
-    assert _distance_to_polyline(pts[0], line).max() < 1e-9
+    assert distance_to_polyline(pts[0], line).max() < 1e-9
     np.testing.assert_allclose(pts[0, [0, -1]], line[[0, -1]], atol=1e-9)
     assert length[0] == np.linalg.norm(np.diff(line, axis=0), axis=1).sum()
     # equally spaced along the arc: every step covers length / 19 of the line

@@ -423,7 +423,9 @@ def test_a_short_soak_reports_memory_latency_and_the_curve(tiny_artifacts, tmp_p
     assert np.isfinite(report["rss_growth_mb_per_1000"]) and report["rss_mb"]["end"] > 0
     lat = report["latency_ms"]
     assert 0 < lat["first"]["p50"] <= lat["first"]["p99"] and lat["last"]["frames"] == [35, 60]
-    assert set(report["passed"]) == {"memory", "latency", "no_errors", "all"}
+    passed = report["passed"]
+    assert set(passed) == {"memory", "latency", "no_errors", "all"} and passed["no_errors"] is True
+    assert passed["all"] == (passed["memory"] and passed["latency"] and passed["no_errors"])
     assert Path(report["png"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert Path(report["json"]).is_file()
 

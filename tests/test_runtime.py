@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import BLOCK_TORCH, NUSCENES, NUSCENES_0061
+from conftest import BLOCK_TORCH, NUSCENES, NUSCENES_0061, distance_to_polyline
 from sparseworld.runtime import FrameError, load_scene
 from sparseworld.runtime.config import get_config
 from sparseworld.runtime.frames import build_frame, keyframe_steps
@@ -471,13 +471,6 @@ def test_rollout_cache_starts_from_the_re_associated_history():
     assert feeds["past_feature"][0, -1, :2, 0].tolist() == [22, 11]
 
 
-def _distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
-    """Distances ``[n]`` of points ``[n, 2]`` to the polyline ``[q, 2]``."""
-    a, ab = line[:-1], line[1:] - line[:-1]
-    t = np.clip(((points[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(points[:, None] - (a + t[..., None] * ab), axis=-1).min(-1)
-
-
 def test_forecast_map_is_slot_aligned_and_an_untrained_dreamer_keeps_it_in_place(tiny_artifacts):
     """Slot i of each horizon is the forecast of the frame's element i; with the dreamer's map
     refinement at its initial zero the forecast is map GIA, which keeps the static map in place
@@ -497,7 +490,7 @@ def test_forecast_map_is_slot_aligned_and_an_untrained_dreamer_keeps_it_in_place
         assert (fm.mask == m.mask).all() and (fm.cls == m.cls).all()
         for j in range(fm.mask.shape[0]):
             for s in np.flatnonzero(m.mask):
-                if _distance_to_polyline(fm.points[j, s, [0, -1]], m.points[s]).max() > 0.01:  # goes beyond it
+                if distance_to_polyline(fm.points[j, s, [0, -1]], m.points[s]).max() > 0.01:  # goes beyond it
                     longer += 1
                     edge = np.abs(np.abs(m.points[s, [0, -1]]) - [x_max, y_max]).min() < 0.5  # the cut end
                     assert edge
