@@ -440,9 +440,12 @@ _PICKLE_MODULES = {"pickle", "_pickle", "cPickle", "dill", "cloudpickle", "jobli
 
 
 def _violations(source: str, rel: str) -> list[str]:
-    """Unsafe deserialisation or evaluation in one module (see the test below)."""
+    """Unsafe deserialisation or evaluation in one module (see the test below); modules imported
+    under another name (``import pickle as pk``) are followed by their real name."""
     found = []
-    for node in ast.walk(ast.parse(source)):
+    tree = ast.parse(source)
+    alias = {a.asname: a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names if a.asname}
+    for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module in _PICKLE_MODULES:
             names = {a.name for a in node.names} & _UNPICKLE
             if names and rel != "runtime/scenes.py":
@@ -461,7 +464,7 @@ def _violations(source: str, rel: str) -> list[str]:
         if isinstance(func, ast.Name) and func.id in {"eval", "exec"}:
             found.append(f"{rel}:{node.lineno}: {func.id}()")
         if isinstance(func, ast.Attribute) and isinstance(func.value, ast.Name):
-            mod, attr = func.value.id, func.attr
+            mod, attr = alias.get(func.value.id, func.value.id), func.attr
             if mod in _PICKLE_MODULES and attr in _UNPICKLE and rel != "runtime/scenes.py":
                 found.append(f"{rel}:{node.lineno}: {mod}.{attr}()")
             if mod == "torch" and attr == "load":
@@ -469,7 +472,7 @@ def _violations(source: str, rel: str) -> list[str]:
                 ok = isinstance(kw.get("weights_only"), ast.Constant) and kw["weights_only"].value is True
                 if not ok:
                     found.append(f"{rel}:{node.lineno}: torch.load without weights_only=True")
-            if mod in {"np", "numpy"} and attr == "load":
+            if mod == "numpy" and attr == "load":
                 kw = {k.arg: k.value for k in node.keywords}
                 if isinstance(kw.get("allow_pickle"), ast.Constant) and kw["allow_pickle"].value is True:
                     found.append(f"{rel}:{node.lineno}: numpy.load(allow_pickle=True)")
@@ -480,10 +483,10 @@ def test_the_scanner_finds_each_kind_of_violation():
     planted = "\n".join([
         "import pickle, torch, numpy as np", "from pickle import loads", "x = pickle.load(f)",
         "class U(pickle.Unpickler): pass", "eval(s)", "exec(s)", "torch.load(p)", "torch.load(p, weights_only=False)",
-        "np.load(p, allow_pickle=True)",
+        "np.load(p, allow_pickle=True)", "import pickle as pk", "pk.loads(b)",
         "torch.load(p, weights_only=True)", "model.eval()", ""])  # the last two are fine
     found = _violations(planted, "models/x.py")
-    assert len(found) == 8, found
+    assert sorted(int(v.split(":")[1]) for v in found) == [2, 3, 4, 5, 6, 7, 8, 9, 11], found
     assert _violations("import pickle\nclass R(pickle.Unpickler): pass\nR(b).load()\n", "runtime/scenes.py") == []
 
 
