@@ -196,8 +196,6 @@ CONTRACTS: dict[str, StageContract] = {
         _plan_outputs("refined")),
 }
 
-STAGES = tuple(CONTRACTS)
-
 
 def _check_unique_names() -> None:
     """ONNX graphs need distinct input and output names; fail at import if a contract breaks that."""
