@@ -199,6 +199,14 @@ def test_padding_perturbation_is_seen_by_an_unmasked_check(built):
     assert not torch.allclose(a, b)
 
 
+def _prior_motion(modes: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+    """An untrained motion head's answer: the mode anchors ``[K, T, 2]`` (agent heading frame)
+    rotated into each agent's heading and moved to its centre (``anchor [A, 11]``) -> ``[A, K, T, 2]``."""
+    s, c = anchor[:, 6, None, None], anchor[:, 7, None, None]
+    x, y = modes[None, ..., 0], modes[None, ..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], -1) + anchor[:, None, None, 0:2]
+
+
 def test_untrained_heads_start_from_their_priors():
     """Untrained, the dreamer keeps every confidence (as GIA keeps the boxes) and the planner's
     heads return their mode anchors: a random-init model forecasts like the references."""
@@ -213,11 +221,7 @@ def test_untrained_heads_start_from_their_priors():
         torch.testing.assert_close(dream[f"next_{name}"], inputs[name].clamp(1e-3, 1 - 1e-3))
     plan_head, motion_head = stages["baseline_head"].plan, stages["baseline_head"].motion
     torch.testing.assert_close(head["plan"][0], plan_head.anchors)
-    anchor = head_in["agent_anchor"][0]  # [A, 11]
-    s, c = anchor[:, 6, None, None], anchor[:, 7, None, None]
-    x, y = motion_head.anchors[None, ..., 0], motion_head.anchors[None, ..., 1]  # mode anchors, agent heading frame
-    expected = torch.stack([c * x - s * y, s * x + c * y], -1) + anchor[:, None, None, 0:2]
-    torch.testing.assert_close(head["motion"][0], expected)
+    torch.testing.assert_close(head["motion"][0], _prior_motion(motion_head.anchors, head_in["agent_anchor"][0]))
 
 
 @pytest.mark.parametrize("map_refine", [False, True])
@@ -278,11 +282,7 @@ def test_baseline_head_on_a_real_nuscenes_frame():
         assert torch.isfinite(v).all()
     # untrained, the motion is each mode anchor rotated into the agent's heading, from its centre
     anchor = torch.from_numpy(frame.agents.anchors)[valid]
-    s, c = anchor[:, 6, None, None], anchor[:, 7, None, None]
-    modes = head.motion.anchors
-    x, y = modes[None, ..., 0], modes[None, ..., 1]
-    torch.testing.assert_close(out["motion"][0, valid], torch.stack([c * x - s * y, s * x + c * y], -1)
-                               + anchor[:, None, None, 0:2])
+    torch.testing.assert_close(out["motion"][0, valid], _prior_motion(head.motion.anchors, anchor))
     torch.testing.assert_close(out["motion_score"][0, valid].sum(-1), torch.ones(int(valid.sum())))
     assert out["action"].shape == (1, 2 + 2 * cfg.plan_steps + cfg.num_commands)
     assert out["action"][0, -cfg.num_commands:].argmax() == frame.ego.command
