@@ -636,7 +636,7 @@ def _fewer(frame: Frame, which: str, rng, cfg) -> Expect:
     return Expect(handled={f"{which}.padded": cap - keep})
 
 
-def _empty_set(frame: Frame, which: str, rng, cfg) -> Expect:
+def _empty_set(frame: Frame, which: str, rng) -> Expect:
     s = frame.agents if which == "agents" else frame.map
     stale = rng.random() < 0.5
     n_occ = int(s.mask.sum())
@@ -649,7 +649,7 @@ def _empty_set(frame: Frame, which: str, rng, cfg) -> Expect:
     return Expect()
 
 
-def _padding_garbage(frame: Frame, which: str, rng, cfg) -> Expect:
+def _padding_garbage(frame: Frame, which: str, rng) -> Expect:
     s = frame.agents if which == "agents" else frame.map
     free = _free(s)
     slots = rng.choice(free, size=min(len(free), int(rng.integers(1, 6))), replace=False)
@@ -731,7 +731,7 @@ def _wrong_array(s, name: str, key: str, rng, cfg) -> Expect:
     return Expect(errors=(field_name,))
 
 
-def _ego_case(frame: Frame, rng, cfg) -> Expect:
+def _ego_case(frame: Frame, rng) -> Expect:
     e = frame.ego
     kind = int(rng.integers(12))
     bad = [np.nan, np.inf, -np.inf][int(rng.integers(3))]
@@ -863,7 +863,7 @@ def _set_group(frame: Frame, which: str, rng, cfg) -> Expect:
         s.track_id[rng.choice(occ, 2, replace=False)] = -1  # two detections without a track: fine
         return Expect()
     if r < 0.60:
-        return _padding_garbage(frame, which, rng, cfg)
+        return _padding_garbage(frame, which, rng)
     if r < 0.72:
         keys = [k for k, v in vars(s).items() if isinstance(v, np.ndarray)]  # the arrays of the set
         key = keys[int(rng.integers(len(keys)))]
@@ -873,7 +873,7 @@ def _set_group(frame: Frame, which: str, rng, cfg) -> Expect:
     if r < 0.88:
         return _fewer(frame, which, rng, cfg)
     if r < 0.95:
-        return _empty_set(frame, which, rng, cfg)
+        return _empty_set(frame, which, rng)
     if r < 0.98:  # memory layout only: Fortran order or a strided view
         geo = getattr(s, geo_key)
         setattr(s, geo_key, np.asfortranarray(geo) if rng.random() < 0.5 else np.repeat(geo, 2, axis=0)[::2])
@@ -902,7 +902,7 @@ def _step_case(base: Frame, rng, cfg, last: float | None) -> tuple[Frame, str, E
                 if g in ("agents", "map"):
                     e = _set_group(frame, g, rng, cfg)
                 elif g == "ego":
-                    e = _ego_case(frame, rng, cfg)
+                    e = _ego_case(frame, rng)
                 else:
                     e = _time_case(frame, rng, last)
                 break

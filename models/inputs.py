@@ -7,13 +7,6 @@ from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.contracts import CONTRACTS, dims
 from sparseworld.runtime.spec import ANCHOR_SIN_COS
 
-_TORCH_DTYPES = {"float32": torch.float32, "int64": torch.int64, "bool": torch.bool}
-
-
-def torch_dtype(name: str) -> torch.dtype:
-    return _TORCH_DTYPES[name]
-
-
 def example_inputs(stage: str, cfg: ModelConfig, batch: int = 1, seed: int = 0,
                    fill: float = 0.5) -> dict[str, torch.Tensor]:
     """Random, valid inputs of a stage: masks True with probability ``fill`` (0: all padding)."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 
 from .config import ModelConfig
-from .contracts import CONTRACTS
 from .errors import FrameError
 from .frames import Frame
 
@@ -29,9 +28,3 @@ def frame_feeds(frame: Frame, cfg: ModelConfig) -> dict[str, np.ndarray]:
         "map_class": m.cls[None], "map_score": m.score[None], "map_mask": m.mask[None],
         "ego_status": ego_status(frame)[None], "command": np.array([frame.ego.command], dtype=np.int64),
     }
-
-
-def empty_history(cfg: ModelConfig, stage: str = "baseline_head") -> dict[str, np.ndarray]:
-    """The history inputs of a stage for an empty cache (first frame): zeros, masks False."""
-    return {spec.name: np.zeros(spec.resolve(cfg), dtype=spec.dtype)
-            for spec in CONTRACTS[stage].inputs if spec.name.startswith("past_")}

@@ -210,17 +210,9 @@ def separations(ego: np.ndarray, forecasts: list["Obstacles"]) -> list[np.ndarra
     return np.split(sep, np.cumsum([f.boxes.shape[1] for f in forecasts])[:-1], axis=2)
 
 
-def near_mask(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray, margin: float,
-              sep: np.ndarray | None = None) -> np.ndarray:
-    """``[P, K]``: agent boxes that may come within ``margin`` of the ego box at that step, for
-    any of the ego trajectories (see :func:`separation`; ``sep``: its value, if computed).
-    No pair closer than ``margin`` is left out."""
-    sep = separation(ego, agents) if sep is None else sep
-    return _near_each(sep, mask, margin).any(axis=0)
-
-
-def _near_each(sep: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
-    """``[C, P, K]``: per ego trajectory, the agent boxes whose separation ``sep`` may be within ``margin``."""
+def near_each(sep: np.ndarray, mask: np.ndarray, margin: float) -> np.ndarray:
+    """``[C, P, K]``: per ego trajectory, the agent boxes whose :func:`separation` ``sep`` may be
+    within ``margin`` of the ego box at that step. No pair closer than ``margin`` is left out."""
     return mask & (sep < margin + _NEAR_SLACK)
 
 
@@ -253,7 +245,7 @@ class Obstacles:
         sep = separation(egos, self.boxes) if sep is None else sep
         out = np.zeros(egos.shape[:2] + (2,))
         hit = np.zeros(egos.shape[:2], bool)
-        for c, t, k in np.argwhere(_near_each(sep, self.mask, theta)).tolist():
+        for c, t, k in np.argwhere(near_each(sep, self.mask, theta)).tolist():
             d, nx, ny, overlapping = _signed_query(objs[c][t], self.object(t, k), sep[c, t, k] <= _NEAR_SLACK)
             hit[c, t] |= overlapping
             if d < theta:
@@ -272,7 +264,7 @@ def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[E
     seps = seps or separations(egos, forecasts)
     hit = np.zeros(egos.shape[:2], bool)
     for f, sep in zip(forecasts, seps):
-        for c, t, k in np.argwhere(_near_each(sep, f.mask, 0.0)).tolist():
+        for c, t, k in np.argwhere(near_each(sep, f.mask, 0.0)).tolist():
             if not hit[c, t]:
                 hit[c, t] = _overlaps(ego_objects[c][t], f.object(t, k))
     return hit

@@ -29,7 +29,7 @@ def evaluated(two_scenes, tmp_path_factory):
     return out, json.loads((out / "metrics.json").read_text())
 
 
-def test_eval_writes_metrics_report_and_plot(evaluated, capsys):
+def test_eval_writes_metrics_report_and_plot(evaluated):
     out, metrics = evaluated
     assert metrics["setup"]["scenes"] == ["scene-0061", "scene-0103"] and metrics["setup"]["frames"] == 79
     assert list(metrics["methods"]) == ["copy-paste", "projection", "const-vel"]

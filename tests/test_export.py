@@ -252,7 +252,7 @@ def test_fast_path_export_validates_its_k_slot_graphs_and_the_runtime_runs_it(tm
         assert np.isfinite(r.plan).all() and r.forecast_agents.anchors.shape[1] == CFG.num_agents
 
 
-def test_weights_read_through_a_shared_transpose_are_stored_transposed(tmp_path):
+def test_weights_read_through_a_shared_transpose_are_stored_transposed():
     """A weight two MatMuls read through one Transpose (what the exporter emits for a layer applied
     twice) becomes a transposed initializer both read directly; the outputs are unchanged."""
     import onnxruntime as ort

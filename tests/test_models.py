@@ -12,12 +12,12 @@ torch = pytest.importorskip("torch")
 from conftest import NUSCENES_0061  # noqa: E402
 from sparseworld.models.cost import stage_flops, stage_parameters  # noqa: E402
 from sparseworld.models.gia import align_agents, align_map, continue_map, with_fields  # noqa: E402
-from sparseworld.models.inputs import example_inputs, torch_dtype  # noqa: E402
+from sparseworld.models.inputs import example_inputs  # noqa: E402
 from sparseworld.models.stages import STAGE_CLASSES, build_stages  # noqa: E402
 from sparseworld.runtime import load_scene  # noqa: E402
 from sparseworld.runtime.config import CONFIGS, get_config  # noqa: E402
 from sparseworld.runtime.contracts import CONTRACTS  # noqa: E402
-from sparseworld.runtime.feeds import empty_history, frame_feeds  # noqa: E402
+from sparseworld.runtime.feeds import frame_feeds  # noqa: E402
 from sparseworld.runtime.frames import build_frame  # noqa: E402
 from sparseworld.runtime.geometry import invert_pose, transform_anchors  # noqa: E402
 
@@ -174,7 +174,7 @@ def test_stage_contract_padding_and_empty_cache(built, stage):
         outputs = module(*inputs.values())
         assert len(outputs) == len(CONTRACTS[stage].outputs)
         for spec, o in zip(CONTRACTS[stage].outputs, outputs):
-            assert tuple(o.shape) == spec.resolve(cfg) and o.dtype == torch_dtype(spec.dtype), spec.name
+            assert tuple(o.shape) == spec.resolve(cfg) and o.numpy().dtype == spec.dtype, spec.name
             assert torch.isfinite(o).all(), spec.name
         # masked slots (current, cached, future) do not influence occupied ones
         perturbed = module(*_perturb_padding(stage, inputs, seed=2).values())
@@ -271,7 +271,9 @@ def test_baseline_head_on_a_real_nuscenes_frame():
     cfg = get_config("small")
     scene = load_scene(NUSCENES_0061)
     frame = build_frame(scene, 50, cfg.frame_config())
-    feeds = {**frame_feeds(frame, cfg), **empty_history(cfg)}
+    history = {s.name: np.zeros(s.resolve(cfg), s.dtype) for s in CONTRACTS["baseline_head"].inputs
+               if s.name.startswith("past_")}  # an empty cache (first frame): zeros, masks False
+    feeds = {**frame_feeds(frame, cfg), **history}
     assert tuple(feeds) == CONTRACTS["baseline_head"].input_names
     head = build_stages(cfg)["baseline_head"]
     with torch.no_grad():

@@ -335,10 +335,10 @@ def test_fcl_objects_are_reused_from_frame_to_frame():
 
 
 def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
-    """near_mask (the separating-axis gap, a lower bound of the distance) against fcl's signed
+    """near_each on the separation (the separating-axis gap, a lower bound of the distance) against fcl's signed
     distance on random oriented boxes: no pair closer than the margin is dropped, and none
     farther than sqrt(2) x the margin is kept."""
-    from sparseworld.runtime.safety import box_object, near_mask, signed_distance
+    from sparseworld.runtime.safety import box_object, near_each, separation, signed_distance
 
     rng = np.random.default_rng(0)
     kept = dropped = 0
@@ -349,7 +349,7 @@ def test_the_near_prefilter_keeps_every_pair_fcl_finds_within_the_margin():
                           rng.uniform(0.3, 3)])
         d, _ = signed_distance(box_object(ego), box_object(agent))
         for margin in (0.0, 0.5):
-            near = near_mask(ego[None], agent[None, None], np.ones((1, 1), bool), margin)[0, 0]
+            near = near_each(separation(ego[None, None], agent[None, None]), np.ones((1, 1), bool), margin)[0, 0, 0]
             if d < margin:
                 assert near, (ego, agent, d, margin)
                 kept += 1
@@ -512,7 +512,7 @@ class _AllocatedOnce:
         self.out = {stage: {t.name: np.zeros(t.resolve(small if stage in FAST_STAGES else cfg), t.dtype)
                             for t in c.outputs} for stage, c in CONTRACTS.items()}
 
-    def run(self, stage, feeds):
+    def run(self, stage, feeds):  # noqa: ARG002 (a session's signature)
         return self.out[stage]
 
 

@@ -278,7 +278,7 @@ def test_the_default_refiner_scenes_leave_out_the_baseline_heads_sumo_and_nuscen
     assert refiners == ["out/sumo_stage3@0,2", base[1]] and base[1].endswith("ngsim/train")
 
 
-def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path, monkeypatch, capsys):
+def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path, monkeypatch):
     from sparseworld.cli import main
     from sparseworld.paths import shipped_checkpoint
     monkeypatch.chdir(tmp_path)
