@@ -5,8 +5,9 @@ restricted unpickler that reconstructs numpy arrays and plain builtins only. The
 then validated and normalised into a :class:`Scene` of flat float64 arrays. Converters
 differ in small ways; the accepted variations are normalised and recorded in
 ``Scene.notes`` (never silently): polylines as lists of tuples or ``[N, 2]``, sizes as
-``[T]`` or ``[T, 1]``, velocities with zeros at track ends, headings in degrees, ego
-length/width swapped, and MetaDrive's catch-all types (tracks ``UNSET``, as ScenarioNet's
+``[T]`` or ``[T, 1]``, planar positions (z = 0), tracks without velocities (finite
+differences of the positions) or heights (1.5 m), velocities with zeros at track ends,
+headings in degrees, ego length/width swapped, and MetaDrive's catch-all types (tracks ``UNSET``, as ScenarioNet's
 Waymo converter writes them, and ``TRAFFIC_OBJECT``, read as ``OTHER``; map ``UNKNOWN``, an
 unknown road line or edge, read as a boundary as MetaDrive's ``is_road_boundary_line``
 does). Content the model has no input for (stop signs, speed bumps, driveways, traffic-light
@@ -57,6 +58,7 @@ _MAP_TYPE_ALIASES = {"UNKNOWN": "boundary"}  # MetaDrive's BOUNDARY_UNKNOWN -> a
 _REQUIRED_TOP = ("metadata", "tracks", "map_features")
 _MAX_SPEED = 70.0  # m/s; faster than this at a valid step is a fault
 _VELOCITY_FIX_MIN_SPEED = 0.5  # m/s; a zero velocity while moving faster is a converter artefact
+DEFAULT_HEIGHT = 1.5  # m; the box height of a track without state.height
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
@@ -174,6 +176,15 @@ class _Checker:
     def __init__(self, label: str):
         self.label = label
         self.notes: list[str] = []
+        self._counts: Counter[str] = Counter()
+
+    def count(self, what: str) -> None:
+        """One more of ``what`` (e.g. a track without some field); :meth:`flush_counts` notes them."""
+        self._counts[what] += 1
+
+    def flush_counts(self) -> None:
+        self.notes += [f"{n} {what}" for what, n in self._counts.items()]
+        self._counts.clear()
 
     def fail(self, field: str, fault: str) -> SceneError:
         return SceneError(self.label, field, fault)
@@ -187,19 +198,18 @@ class _Checker:
             raise self.fail(field, f"not numeric ({type(value).__name__}: {exc})") from exc
         return arr
 
-    def per_step(self, value: Any, field: str, T: int, width: int | None) -> np.ndarray:
-        """Coerce a per-step field to [T] (width None) or [T, width]; [T, 1] and [T] both accepted."""
+    def per_step(self, value: Any, field: str, T: int, widths: tuple[int, ...] = ()) -> np.ndarray:
+        """Coerce a per-step field to ``[T]`` (no ``widths``; ``[T, 1]`` accepted) or ``[T, w]``
+        for one of ``widths``."""
         arr = self.array(value, field)
-        if width is None or width == 1:
+        if not widths:
             if arr.ndim == 2 and arr.shape[1] == 1:
                 arr = arr[:, 0]
             if arr.ndim != 1 or arr.shape[0] != T:
                 raise self.fail(field, f"shape {arr.shape}, expected [{T}] or [{T}, 1] (T={T})")
             return arr
-        if arr.ndim != 2 or arr.shape[0] != T or arr.shape[1] not in (width, width - 1):
-            raise self.fail(field, f"shape {arr.shape}, expected [{T}, {width}] (T={T})")
-        if arr.shape[1] == width - 1:  # planar positions: z = 0
-            arr = np.concatenate([arr, np.zeros((T, 1))], axis=1)
+        if arr.ndim != 2 or arr.shape[0] != T or arr.shape[1] not in widths:
+            raise self.fail(field, f"shape {arr.shape}, expected [{T}, {' or '.join(map(str, widths))}] (T={T})")
         return arr
 
 
@@ -232,6 +242,7 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
 
     ids = tuple(tracks)
     cols = [_parse_track(tid, tracks[tid], T, ck) for tid in ids]
+    ck.flush_counts()
     _note_aliases(ck, "tracks", [str(t.get("type")) for t in tracks.values()], _TRACK_TYPE_ALIASES)
     track_class = np.array([c[0] for c in cols], dtype=np.int64)
     position = np.stack([c[1] for c in cols])
@@ -334,25 +345,30 @@ def _parse_track(tid: str, track: Any, T: int, ck: _Checker):
     for key in ("position", "heading", "valid", "length", "width"):
         if key not in st:
             raise ck.fail(f"{where}.state.{key}", "missing")
-    valid_raw = ck.per_step(st["valid"], f"{where}.state.valid", T, None)
+    valid_raw = ck.per_step(st["valid"], f"{where}.state.valid", T)
     if not np.isin(valid_raw, (0.0, 1.0)).all():
         raise ck.fail(f"{where}.state.valid", "values must be 0/1")
     valid = valid_raw.astype(bool)
-    position = ck.per_step(st["position"], f"{where}.state.position", T, 3)
-    heading = ck.per_step(st["heading"], f"{where}.state.heading", T, None)
+    position = ck.per_step(st["position"], f"{where}.state.position", T, (3, 2))
+    if position.shape[1] == 2:
+        position = np.concatenate([position, np.zeros((T, 1))], axis=1)
+        ck.count("tracks with planar positions: z = 0")
+    heading = ck.per_step(st["heading"], f"{where}.state.heading", T)
     if "velocity" in st:
-        velocity = ck.per_step(st["velocity"], f"{where}.state.velocity", T, 2)
-        if velocity.shape[1] == 3:
-            velocity = velocity[:, :2]
+        velocity = ck.per_step(st["velocity"], f"{where}.state.velocity", T, (2, 3))[:, :2]
     else:
-        velocity = np.zeros((T, 2))  # repaired from positions below
+        velocity = np.full((T, 2), np.nan)  # derived from the positions (_repair_velocities)
+        ck.count("tracks without state.velocity: finite differences of their positions")
     if "height" in st:
-        height = ck.per_step(st["height"], f"{where}.state.height", T, None)
+        height = ck.per_step(st["height"], f"{where}.state.height", T)
     else:
-        height = np.full(T, 1.5)
-    size = np.stack([ck.per_step(st["length"], f"{where}.state.length", T, None),
-                     ck.per_step(st["width"], f"{where}.state.width", T, None), height], axis=-1)
-    for name, arr in (("position", position), ("heading", heading), ("velocity", velocity), ("size", size)):
+        height = np.full(T, DEFAULT_HEIGHT)
+        ck.count(f"tracks without state.height: {DEFAULT_HEIGHT} m")
+    size = np.stack([ck.per_step(st["length"], f"{where}.state.length", T),
+                     ck.per_step(st["width"], f"{where}.state.width", T), height], axis=-1)
+    given = [("position", position), ("heading", heading), ("size", size)] + \
+        ([("velocity", velocity)] if "velocity" in st else [])
+    for name, arr in given:
         bad = ~np.isfinite(arr[valid])
         if bad.any():
             raise ck.fail(f"{where}.state.{name}", f"non-finite value at valid step "
@@ -386,9 +402,9 @@ def _normalise_headings(heading: np.ndarray, valid: np.ndarray, ck: _Checker) ->
 
 def _repair_velocities(position: np.ndarray, velocity: np.ndarray, valid: np.ndarray,
                        ts: np.ndarray, ck: _Checker) -> np.ndarray:
-    """Replace zero velocities at the ends of moving tracks (a converter artefact) by finite differences."""
-    if ts.shape[0] < 2:
-        return velocity
+    """Velocities from finite differences of the positions where the scene has none (NaN rows:
+    tracks without ``state.velocity``; 0 where a track is valid at one step only) and in place
+    of zero velocities at the ends of moving tracks (a converter artefact)."""
     xy = position[..., :2]
     dt = np.diff(ts)  # [T-1]
     step_ok = valid[:, 1:] & valid[:, :-1]  # [N, T-1]
@@ -396,12 +412,14 @@ def _repair_velocities(position: np.ndarray, velocity: np.ndarray, valid: np.nda
     nan = np.full_like(fwd[:, :1], np.nan)
     after, before = np.concatenate([fwd, nan], axis=1), np.concatenate([nan, fwd], axis=1)
     fd = np.where(np.isnan(after), before, np.where(np.isnan(before), after, 0.5 * (after + before)))
+    velocity = velocity.copy()
+    missing = np.isnan(velocity).any(-1)
+    velocity[missing] = np.nan_to_num(fd[missing])
     pad = np.zeros_like(valid[:, :1])
     track_end = valid & ~(np.concatenate([pad, valid[:, :-1]], 1) & np.concatenate([valid[:, 1:], pad], 1))
     moving = np.linalg.norm(np.nan_to_num(fd), axis=-1) > _VELOCITY_FIX_MIN_SPEED
-    zero = track_end & (velocity == 0).all(-1) & moving
+    zero = track_end & (velocity == 0).all(-1) & moving & ~missing
     if zero.any():
-        velocity = velocity.copy()
         velocity[zero] = fd[zero]
         ck.notes.append(f"{int(zero.sum())} zero velocities at track ends replaced by finite differences")
     return velocity

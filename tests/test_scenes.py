@@ -10,7 +10,7 @@ import pytest
 
 from conftest import NUSCENES_0061, shipped_files
 from sparseworld.runtime import SceneError, load_scene
-from sparseworld.runtime.scenes import MAP_FEATURE_CATEGORIES, parse_scene, write_scene
+from sparseworld.runtime.scenes import DEFAULT_HEIGHT, MAP_FEATURE_CATEGORIES, parse_scene, write_scene
 from sparseworld.runtime.frames import FrameConfig, build_frame, keyframe_steps
 from sparseworld.runtime.spec import AGENT_CLASSES
 
@@ -109,6 +109,34 @@ def test_zero_velocities_at_track_ends_are_repaired(raw):
     np.testing.assert_allclose(scene.velocity[i, -1], (p[-1] - p[-2]) / (ts[-1] - ts[-2]), atol=1e-5)
     assert np.linalg.norm(scene.velocity[i, 0]) > 1.0
     assert any("track ends" in n for n in scene.notes)
+
+
+def test_tracks_without_velocity_height_or_z_get_them_derived_and_noted(raw):
+    ref = parse_scene(raw)
+    tids = [k for k in raw["tracks"] if k != "ego"][:3]
+    for tid in tids:
+        st = raw["tracks"][tid]["state"]
+        del st["velocity"], st["height"]
+        st["position"] = st["position"][:, :2]
+    scene = parse_scene(raw)
+    assert "3 tracks without state.velocity: finite differences of their positions" in scene.notes
+    assert f"3 tracks without state.height: {DEFAULT_HEIGHT} m" in scene.notes
+    assert "3 tracks with planar positions: z = 0" in scene.notes
+    for tid in tids:
+        i = scene.track_ids.index(tid)
+        valid, p, ts = scene.valid[i], scene.position[i, :, :2], scene.ts
+        t = int(np.flatnonzero(valid[1:-1] & valid[2:] & valid[:-2])[0]) + 1  # an inner step
+        np.testing.assert_allclose(scene.velocity[i, t], 0.5 * ((p[t + 1] - p[t]) / (ts[t + 1] - ts[t])
+                                                               + (p[t] - p[t - 1]) / (ts[t] - ts[t - 1])))
+        assert (scene.size[i, valid, 2] == DEFAULT_HEIGHT).all() and (scene.position[i, :, 2] == 0).all()
+        assert (scene.velocity[i, ~valid] == 0).all()
+    other = [i for i, tid in enumerate(scene.track_ids) if tid not in tids]
+    np.testing.assert_array_equal(scene.velocity[other], ref.velocity[other])
+
+
+def test_a_velocity_of_one_component_is_refused(raw):
+    raw["tracks"]["ego"]["state"]["velocity"] = raw["tracks"]["ego"]["state"]["velocity"][:, :1]
+    _fault(raw, r"tracks\['ego'\]\.state\.velocity: shape \(191, 1\), expected \[191, 2 or 3\]")
 
 
 def test_headings_in_degrees_are_converted(raw):
