@@ -79,6 +79,20 @@ def next_ego_status(action: np.ndarray, motion: np.ndarray, status: np.ndarray, 
     return np.array([*v_next, *((v_next - v_now) / dt), motion[2] / dt], dtype=np.float32)
 
 
+def start_state(current: dict, base: dict) -> dict:
+    """The instances a rollout starts from: the current frame's boxes, scores and masks with
+    the baseline head's features (numpy arrays or torch tensors alike)."""
+    state = {k: current[k] for k in ("agent_anchor", "agent_score", "agent_mask", "map_anchor", "map_score",
+                                      "map_mask")}
+    return {**state, "agent_feature": base["planner_agent_feature"], "map_feature": base["planner_map_feature"],
+            "ego_feature": base["planner_ego_feature"]}
+
+
+def next_state(state: dict, dream: dict) -> dict:
+    """The instances one step ahead: the dreamer's ``next_*`` outputs; the slots' masks stay."""
+    return {**state, **{k.removeprefix("next_"): v for k, v in dream.items()}}
+
+
 @dataclass
 class RolloutResult:
     """Everything one frame produced (arrays without the batch axis). Some arrays are the
@@ -158,11 +172,7 @@ class Pipeline:
         a = cfg.num_agents
         token_mask[:a], token_mask[a:a + m], token_mask[a + m] = frame.agents.mask, frame.map.mask, True
         # rollout: instances of the current step, in the current step's ego frame (fast path: K agent slots)
-        state = {"agent_anchor": current["agent_anchor"], "agent_feature": base["planner_agent_feature"],
-                 "agent_score": current["agent_score"], "agent_mask": current["agent_mask"],
-                 "map_anchor": current["map_anchor"], "map_feature": base["planner_map_feature"],
-                 "map_score": current["map_score"], "map_mask": current["map_mask"],
-                 "ego_feature": base["planner_ego_feature"]}
+        state = start_state(current, base)
         fast, context = self.fast, self._context
         if fast is not None:
             top = fast.select(frame.agents.mask, frame.agents.score)
@@ -173,7 +183,6 @@ class Pipeline:
             fast.start(frame.agents.anchors, frame.agents.mask, top)
         else:
             tokens, step_features, rollout_mask = None, features, token_mask
-        agent_mask = state["agent_mask"]
         self.rollout.seed(self.history, tokens)
         self.history.push(features, frame.agents.anchors, frame.map.points, token_mask, frame.agents.track_id, pose,
                           now)
@@ -191,11 +200,7 @@ class Pipeline:
             self.rollout.push(step_features, state["agent_anchor"][0], rollout_mask, step_pose, step_time)
             step_pose, step_time = compose_pose(step_pose, motion), step_time + cfg.dt
             status = next_ego_status(action[0], motion, status[0], cfg)[None]
-            state = {"agent_anchor": dream["next_agent_anchor"], "agent_feature": dream["next_agent_feature"],
-                     "agent_score": dream["next_agent_score"], "agent_mask": agent_mask,
-                     "map_anchor": dream["next_map_anchor"], "map_feature": dream["next_map_feature"],
-                     "map_score": dream["next_map_score"], "map_mask": current["map_mask"],
-                     "ego_feature": dream["next_ego_feature"]}
+            state = next_state(state, dream)
             past = self.rollout.feeds(step_pose, step_time)
             fmp = self._run("future_planner", {**state, "ego_status": status, "command": current["command"],
                                                **past}, timings)

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from sparseworld.runtime.config import ModelConfig
+from sparseworld.runtime.contracts import CONTRACTS
 from sparseworld.runtime.errors import SparseWorldError
 from sparseworld.runtime.feeds import frame_feeds
 from sparseworld.runtime.frames import Frame, build_frame, keyframe_steps, keyframe_stride
@@ -46,9 +47,9 @@ CACHE_VERSION = 2
 MAP_MATCH_DISTANCE = 1.0  # m: a point this close to the other polyline overlaps it
 MAP_MATCH_OVERLAP = 0.5  # fraction of the points of one polyline that must overlap the other
 
-# Fields of a record that the models take as inputs (runtime.feeds.frame_feeds names).
-INPUT_FIELDS = ("agent_anchor", "agent_class", "agent_score", "agent_mask", "map_anchor", "map_class", "map_score",
-                "map_mask", "ego_status", "command")
+# Fields of a record that the models take as inputs: the baseline head's current-frame inputs
+# (runtime.feeds.frame_feeds names)
+INPUT_FIELDS = tuple(n for n in CONTRACTS["baseline_head"].input_names if not n.startswith("past_"))
 
 
 @dataclass(frozen=True)

@@ -54,10 +54,11 @@ from torch import nn
 from tqdm import tqdm
 
 from sparseworld.runtime.config import ModelConfig, get_config
+from sparseworld.runtime.contracts import EGO_STATUS_FIELDS, PLAN_STATUS_FIELDS
 from sparseworld.runtime.errors import SparseWorldError
 from sparseworld.runtime.geometry import compose_pose, relative_pose
 from sparseworld.runtime.imq import InstanceMemoryQueue, RolloutCache
-from sparseworld.runtime.rollout import MAX_FRAME_GAP, ego_motion, next_ego_status
+from sparseworld.runtime.rollout import MAX_FRAME_GAP, ego_motion, next_ego_status, next_state, start_state
 
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..layers import FFN, AttentionBlock, zero_init
@@ -73,7 +74,7 @@ STATE_FORMAT = "sparseworld-train-state-2"  # 2: the memory queues keep map cent
 STAGE_NAMES = {1: "baseline", 2: "world", 3: "refiners"}
 TRAINED = {1: ("baseline_head",), 2: ("dreamer_step", "future_planner"), 3: ("motion_refiner", "planning_refiner")}
 SCL_MIN_SCORE = 0.3  # agents below this confidence are not obstacles of the Safety-Critical Loss
-STATUS_TARGET = (0, 1, 4)  # vx, vy, yaw_rate of the ego status (contracts.PLAN_STATUS_FIELDS)
+STATUS_TARGET = [EGO_STATUS_FIELDS.index(f) for f in PLAN_STATUS_FIELDS]  # the ego status fields plans predict
 
 
 @dataclass
@@ -303,7 +304,7 @@ class Objective(nn.Module):
     def baseline(self, batch, past):
         s = self.stages["baseline_head"]
         names = s.contract.output_names
-        out = s(*[batch[k] for k in INPUT_FIELDS], past["past_feature"], past["past_agent_anchor"], past["past_mask"])
+        out = s(*[{**batch, **past}[k] for k in s.contract.input_names])
         return dict(zip(names, out))
 
     def forward(self, batch: dict, past: dict, host: tuple):
@@ -315,7 +316,7 @@ class Objective(nn.Module):
         features = _tokens(base["planner_agent_feature"], base["planner_map_feature"],
                            base["planner_ego_feature"]).detach().numpy()
         agent_ok = batch["agent_mask"] & (batch["track_id"] >= 0)
-        status_target = batch["ego_status"][:, list(STATUS_TARGET)]
+        status_target = batch["ego_status"][:, STATUS_TARGET]
         if self.stage == 1:
             logs["motion_reg"], logs["motion_cls"] = L.motion_loss(base["motion"], base["motion_score"],
                                                                    batch["agent_future"], batch["agent_future_mask"],
@@ -343,11 +344,7 @@ def rollout(stages, cfg: ModelConfig, batch: dict, base: dict, streams: Streams,
             features: np.ndarray) -> list[dict]:
     """The f-step Sparse Dreamer + FMP rollout of ``runtime.rollout.Pipeline.step``, batched."""
     dreamer, fmp = stages["dreamer_step"], stages["future_planner"]
-    state = {"agent_anchor": batch["agent_anchor"], "agent_feature": base["planner_agent_feature"],
-             "agent_score": batch["agent_score"], "agent_mask": batch["agent_mask"],
-             "map_anchor": batch["map_anchor"], "map_feature": base["planner_map_feature"],
-             "map_score": batch["map_score"], "map_mask": batch["map_mask"],
-             "ego_feature": base["planner_ego_feature"]}
+    state = start_state(batch, base)
     action = base["action"]
     status = batch["ego_status"].numpy().copy()
     pose0 = [r["pose"] for r in records]
@@ -361,29 +358,19 @@ def rollout(stages, cfg: ModelConfig, batch: dict, base: dict, streams: Streams,
         motion = np.stack([ego_motion(a, cfg) for a in act])  # [B, 3]
         past = _copy_feeds([c.feeds(p, t, anchors=False) for c, p, t in zip(caches, step_pose, step_time)],
                            ("past_feature", "past_mask", "past_time", "past_pose"))
-        dream = dict(zip(dreamer.contract.output_names, dreamer(
-            *[state[k] for k in ("agent_anchor", "agent_feature", "agent_score", "agent_mask", "map_anchor",
-                                 "map_feature", "map_score", "map_mask", "ego_feature")],
-            action, torch.from_numpy(motion.astype(np.float32)), past["past_feature"], past["past_mask"],
-            past["past_time"], past["past_pose"])))
+        feeds = {**state, **past, "action": action, "ego_motion": torch.from_numpy(motion.astype(np.float32))}
+        dream = dict(zip(dreamer.contract.output_names, dreamer(*[feeds[k] for k in dreamer.contract.input_names])))
         anchors = state["agent_anchor"].detach().numpy().astype(np.float64)
         for i, c in enumerate(caches):
             c.push(step_features[i], anchors[i], token_masks[i], step_pose[i], step_time[i])
         step_pose = [compose_pose(p, mo) for p, mo in zip(step_pose, motion)]
         step_time = [t + cfg.dt for t in step_time]
         status = np.stack([next_ego_status(a, mo, s, cfg) for a, mo, s in zip(act, motion, status)])
-        state = {"agent_anchor": dream["next_agent_anchor"], "agent_feature": dream["next_agent_feature"],
-                 "agent_score": dream["next_agent_score"], "agent_mask": batch["agent_mask"],
-                 "map_anchor": dream["next_map_anchor"], "map_feature": dream["next_map_feature"],
-                 "map_score": dream["next_map_score"], "map_mask": batch["map_mask"],
-                 "ego_feature": dream["next_ego_feature"]}
+        state = next_state(state, dream)
         past = _copy_feeds([c.feeds(p, t) for c, p, t in zip(caches, step_pose, step_time)],
                            ("past_feature", "past_agent_anchor", "past_mask"))
-        plan = dict(zip(fmp.contract.output_names, fmp(
-            *[state[k] for k in ("agent_anchor", "agent_feature", "agent_score", "agent_mask", "map_anchor",
-                                 "map_feature", "map_score", "map_mask", "ego_feature")],
-            torch.from_numpy(status), batch["command"], past["past_feature"], past["past_agent_anchor"],
-            past["past_mask"])))
+        feeds = {**state, **past, "ego_status": torch.from_numpy(status), "command": batch["command"]}
+        plan = dict(zip(fmp.contract.output_names, fmp(*[feeds[k] for k in fmp.contract.input_names])))
         # the FMP's auxiliary motion head (training only) on the agent features it returned
         plan["motion"], plan["motion_score"] = fmp.motion(plan["planner_agent_feature"], state["agent_anchor"])
         state.update(agent_feature=plan["planner_agent_feature"], map_feature=plan["planner_map_feature"],
@@ -463,7 +450,7 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
                                                            batch["agent_class"], w.motion_pedestrian)
     logs["plan_reg"], logs["plan_cls"] = L.plan_loss(plan["plan"], plan["plan_score"], batch["command"],
                                                      batch["ego_future"], batch["ego_future_mask"])
-    logs["plan_status"] = L.status_loss(plan["plan_status"], batch["ego_status"][:, list(STATUS_TARGET)])
+    logs["plan_status"] = L.status_loss(plan["plan_status"], batch["ego_status"][:, STATUS_TARGET])
     trajs, probs = L.command_plans(plan["plan"], plan["plan_score"], batch["command"])
     pick = probs.detach().argmax(-1)
     selected = trajs[torch.arange(trajs.shape[0]), pick]  # [B, P, 2]
