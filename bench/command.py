@@ -23,6 +23,7 @@ import numpy as np
 
 from sparseworld.bench.measure import stats
 from sparseworld.bench.worker import BACKENDS, default_scene
+from sparseworld.cliargs import at_least
 from sparseworld.runtime.errors import SparseWorldError
 
 WORKER_TIMEOUT_S = 3600  # s: the longest a worker may take to load, warm up or time its frames
@@ -46,20 +47,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="report folder (created)")
     p.add_argument("--backends", nargs="+", choices=list(BACKENDS), default=list(BACKENDS), metavar="NAME",
                    help=f"subset of {', '.join(BACKENDS)}")
-    p.add_argument("--frames", type=int, default=20, help="timed frames per backend (default 20)")
-    p.add_argument("--warmup", type=int, default=3, help="untimed frames first (default 3)")
-    p.add_argument("--rounds", type=int, default=4,
+    p.add_argument("--frames", type=at_least(1), default=20, help="timed frames per backend (default 20)")
+    p.add_argument("--warmup", type=at_least(0), default=3, help="untimed frames first (default 3)")
+    p.add_argument("--rounds", type=at_least(1), default=4,
                    help="the timed frames come in this many rounds, every backend taking its turn in each "
                         "(the order rotating); IGT ratios are medians over the rounds' ratios (default 4)")
-    p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2; --soak runs 1)")
-    p.add_argument("--memory-runs", type=int, default=3,
+    p.add_argument("--threads", type=at_least(1), default=2, help="intra-op threads (default 2; --soak runs 1)")
+    p.add_argument("--memory-runs", type=at_least(1), default=3,
                    help="IM is the median peak of this many processes per backend: the timed one, then the "
                         "others one at a time, each running the same warm-up and frames (a process's peak "
                         "moves by tens of MB from run to run; default 3, 1: the timed process alone)")
     p.add_argument("--no-sweeps", action="store_true", help="skip the scaling sweeps")
     p.add_argument("--scene", type=Path, default=None, help="scene whose frames are used (default scene-0061)")
-    p.add_argument("--soak", type=int, default=None, metavar="N", help="instead: stream N frames through one runtime")
-    p.add_argument("--fuzz", type=int, default=None, metavar="N", help="instead: N generated bad inputs")
+    p.add_argument("--soak", type=at_least(1), default=None, metavar="N",
+                   help="instead: stream N frames through one runtime")
+    p.add_argument("--fuzz", type=at_least(1), default=None, metavar="N", help="instead: N generated bad inputs")
     p.add_argument("--seed", type=int, default=0, help="seed of --fuzz (default 0)")
     p.set_defaults(func=run)
 
@@ -190,10 +192,8 @@ def ratios(results: dict) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not 1 <= args.rounds <= args.frames:
+    if args.rounds > args.frames:
         raise SparseWorldError(f"--rounds must be between 1 and --frames ({args.frames}), got {args.rounds}")
-    if args.memory_runs < 1:
-        raise SparseWorldError(f"--memory-runs must be at least 1, got {args.memory_runs}")
     args.out.mkdir(parents=True, exist_ok=True)
     scene = args.scene or default_scene()
     if args.soak is not None:

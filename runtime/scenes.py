@@ -156,7 +156,9 @@ def scene_files(folder: str | Path) -> list[Path]:
         raise SceneError(str(folder), "folder", "does not exist or is neither a folder nor a *.pkl file")
     files = sorted(folder.glob("*.pkl"))
     if not files:
-        raise SceneError(str(folder), "folder", "holds no scene files (*.pkl)")
+        inner = sorted({f.parent.name for f in folder.glob("*/*.pkl")})
+        raise SceneError(str(folder), "folder", "holds no scene files (*.pkl)" + (
+            f"; its subfolders {', '.join(inner)} do: name them" if inner else ""))
     return files
 
 

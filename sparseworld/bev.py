@@ -55,6 +55,7 @@ def _finish(fig, ax, path: str | Path, limits, title: str, dpi: int) -> Path:
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
     pyplot().close(fig)
     return path

@@ -11,6 +11,8 @@ from pathlib import Path
 
 from sparseworld import __version__, cmd_demo, cmd_export, cmd_parity, cmd_run
 from sparseworld.bench import command as bench_command
+from sparseworld.cliargs import at_least
+from sparseworld.paths import shipped_checkpoint
 from sparseworld.runtime.errors import SparseWorldError
 
 _EPILOG = """\
@@ -49,7 +51,7 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
                                     "or goes straight). Seeded: the same seed writes the same files. "
                                     "Needs: pip install 'sparseworld[sumo]'.")
     s.add_argument("--out", type=Path, required=True, help="output folder (created)")
-    s.add_argument("--scenes", type=int, default=20, help="number of scenes (default 20)")
+    s.add_argument("--scenes", type=at_least(1), default=20, help="number of scenes (default 20)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     s.add_argument("--lingering-pedestrians", type=float, default=0.0, metavar="SHARE",
                    help="share of the background pedestrians that stand still for 10-60 s where they "
@@ -63,7 +65,9 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
                                     "(map elements, agent boxes, ego and its 3 s future). "
                                     "Needs: pip install 'sparseworld[viz]'.")
     v.add_argument("scene", type=Path, help="a ScenarioNet *.pkl scene")
-    v.add_argument("--time", type=float, default=None, help="seconds into the scene (default: the middle)")
+    v.add_argument("--time", type=float, default=None,
+                   help="seconds into the scene, within its duration; the nearest keyframe is drawn (default: the "
+                        "middle)")
     v.add_argument("--noise", choices=("oracle", "camera"), default="oracle",
                    help="perception stand-in: exact boxes, or camera-like noise (default oracle)")
     v.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
@@ -80,8 +84,6 @@ def _cmd_data_sumo(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from sparseworld.sumo import generate_scenes
-    if args.scenes < 1:
-        raise SystemExit("sparseworld data sumo: --scenes must be at least 1")
     try:
         with tqdm(total=args.scenes, desc="sumo scenes", unit="scene") as bar:
             files = generate_scenes(args.out, args.scenes, args.seed, progress=bar.update,
@@ -103,6 +105,8 @@ def _cmd_data_show(args: argparse.Namespace) -> int:
     steps = keyframe_steps(scene)
     if args.time is None:
         step = int(steps[len(steps) // 2])
+    elif not 0.0 <= args.time <= scene.duration:
+        raise SparseWorldError(f"--time {args.time}: outside the scene's [0, {scene.duration:.1f}] s")
     else:
         step = int(steps[np.argmin(np.abs(scene.ts[steps] - args.time))])
     noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
@@ -131,7 +135,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                    help="perception stand-in on the predictors' inputs; the ground truth stays exact "
                         "(default oracle)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    p.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint for --predictor eager")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="trained checkpoint for --predictor eager (default: the shipped one)")
     p.add_argument("--artifacts", type=Path, default=None, help="exported artifacts folder for --predictor runtime")
     p.set_defaults(func=_cmd_eval)
 
@@ -145,11 +150,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from sparseworld.runtime.predictions import FORECAST_HORIZONS
     from sparseworld.tables import format_table
     frame_cfg = FrameConfig()
-    weights = {"checkpoint": args.checkpoint, "artifacts": args.artifacts}
+    for option, predictor in (("checkpoint", "eager"), ("artifacts", "runtime")):
+        if getattr(args, option) is not None and predictor not in args.predictor:
+            raise SparseWorldError(f"--{option} is for --predictor {predictor}, which is not among "
+                                   f"--predictor {' '.join(args.predictor)}")
+    weights = {"checkpoint": args.checkpoint or shipped_checkpoint("small"), "artifacts": args.artifacts}
     try:
         predictors = {n: make_predictor(n, weights) for n in dict.fromkeys(args.predictor)}
     except PredictorUnavailable as exc:
-        print(f"sparseworld eval: {exc}", file=sys.stderr)
+        print(f"sparseworld eval: error: {exc}", file=sys.stderr)
         return 2
     noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
     results = evaluate(args.scenes, predictors, EvalConfig(frame_cfg, noise))

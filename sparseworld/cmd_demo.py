@@ -11,8 +11,8 @@ import json
 import sys
 from pathlib import Path
 
-from sparseworld import __version__
-from sparseworld.paths import cache_dir, export_source_digest, shipped_checkpoint, shipped_scenes
+from sparseworld.cliargs import at_least, export_is_current
+from sparseworld.paths import cache_dir, shipped_checkpoint, shipped_scenes
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -23,10 +23,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "shipped nuScenes-mini scenes through "
                     "the torch-free runtime, and print per-stage latency, trajectory-selection choices, collisions "
                     "avoided and the paths of the pictures.")
-    p.add_argument("--scenes", type=Path, nargs="+", default=None,
-                   help="scene folders (default: the shipped nuScenes-mini scenes)")
+    p.add_argument("--scenes", type=Path, nargs="+", default=None, metavar="SRC",
+                   help="folders of ScenarioNet *.pkl scenes, or single *.pkl files (default: the shipped "
+                        "nuScenes-mini scenes)")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
-    p.add_argument("--every", type=int, default=8, help="draw every N-th frame (default 8)")
+    p.add_argument("--every", type=at_least(0), default=8, help="draw every N-th frame (0: no pictures; default 8)")
     p.set_defaults(func=run)
 
 
@@ -38,9 +39,7 @@ def reusable(folder: Path, digest: str | None) -> bool:
     try:
         m = load_manifest(folder)
         same = m.data["weights"].get("sha256") == digest if digest else m.data["weights"].get("random_init") == 0
-        versions = m.data["versions"]
-        return (same and versions.get("sparseworld") == __version__
-                and versions.get("sparseworld_source") == export_source_digest())
+        return same and export_is_current(m)
     except (SparseWorldError, KeyError, json.JSONDecodeError):
         return False
 

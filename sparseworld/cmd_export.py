@@ -5,6 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from sparseworld.cliargs import at_least
 from sparseworld.paths import shipped_checkpoint, shipped_scenes
 from sparseworld.runtime.config import CONFIGS
 from sparseworld.runtime.errors import ArtifactError
@@ -29,17 +30,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", choices=sorted(CONFIGS), default=None,
                    help="model config (default: the checkpoint's; 'small' for the shipped model)")
     p.add_argument("--out", type=Path, required=True, help="artifact folder (created)")
-    p.add_argument("--opset", type=int, default=None, help="ONNX opset, >= 17 (default 23)")
+    p.add_argument("--opset", type=at_least(17), default=None, help="ONNX opset, >= 17 (default 23)")
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
                    help="int8 adds dynamically quantized graphs of the heavy stages (default fp32)")
-    p.add_argument("--fast-topk", type=int, default=None, metavar="K",
+    p.add_argument("--fast-topk", type=at_least(1), default=None, metavar="K",
                    help="also export the fast path: dreamer and FMP on the top-K agent slots (e.g. 300 for the "
-                        "paper config), validated at task level")
+                        "paper config; at most the config's agent slots), validated at task level")
     p.add_argument("--seed", type=int, default=0, help="seed of --random-init (default 0)")
     p.add_argument("--scenes", type=Path, nargs="+", default=None,
                    help="scene folders for validation (default: the shipped nuScenes-mini scenes)")
-    p.add_argument("--val-scenes", type=int, default=2, help="validation scenes (default 2)")
-    p.add_argument("--val-frames", type=int, default=6, help="consecutive keyframes per validation scene (default 6)")
+    p.add_argument("--val-scenes", type=at_least(1), default=2, help="validation scenes (default 2)")
+    p.add_argument("--val-frames", type=at_least(1), default=6,
+                   help="consecutive keyframes per validation scene (default 6)")
     p.set_defaults(func=run)
 
 

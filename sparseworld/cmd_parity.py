@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from sparseworld.cliargs import warn_if_stale
 from sparseworld.paths import shipped_checkpoint, shipped_scenes
 from sparseworld.runtime.errors import ArtifactError
 
@@ -24,8 +25,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--artifacts", type=Path, required=True, help="artifact folder from `sparseworld export`")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="the checkpoint the artifacts were exported from (default: the shipped one)")
-    p.add_argument("--scenes", type=Path, nargs="+", default=None, metavar="DIR",
-                   help="scene folders (default: every shipped scene: nuScenes-mini, NGSIM train and val)")
+    p.add_argument("--scenes", type=Path, nargs="+", default=None, metavar="SRC",
+                   help="folders of ScenarioNet *.pkl scenes, or single *.pkl files (default: every shipped "
+                        "scene: nuScenes-mini, NGSIM train and val)")
     p.add_argument("--noise", choices=("oracle", "camera"), default="camera",
                    help="perception stand-in on the inputs (default camera)")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
@@ -40,7 +42,10 @@ def run(args: argparse.Namespace) -> int:
     from sparseworld.runtime.runtime import Runtime
 
     ckpt = args.checkpoint or shipped_checkpoint("small")
+    if not ckpt.is_file():
+        raise ArtifactError(str(ckpt), "checkpoint", "not found")
     candidate = Runtime.from_artifacts(args.artifacts)
+    warn_if_stale(candidate.manifest)
     exported_from = candidate.manifest.data["weights"].get("sha256")
     if exported_from != sha256_file(ckpt):
         raise ArtifactError(str(args.artifacts / "manifest.json"), "weights.sha256",

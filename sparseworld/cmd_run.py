@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sparseworld.cliargs import at_least, output_folder, warn_if_stale
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -18,13 +20,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "per frame: candidates with SCL and collisions, the selected and adjusted plan, timings), "
                     "a bird's-eye-view PNG every --every frames and an animated GIF per scene.")
     p.add_argument("--artifacts", type=Path, required=True, help="folder written by `sparseworld export`")
-    p.add_argument("--scenes", type=Path, nargs="+", required=True, help="folders of ScenarioNet *.pkl scenes")
-    p.add_argument("--out", type=Path, required=True, help="output folder (created)")
-    p.add_argument("--every", type=int, default=4, help="draw every N-th frame (0: no pictures; default 4)")
+    p.add_argument("--scenes", type=Path, nargs="+", required=True, metavar="SRC",
+                   help="folders of ScenarioNet *.pkl scenes, or single *.pkl files")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output folder (created; a previous run's results and pictures there are replaced)")
+    p.add_argument("--every", type=at_least(0), default=4, help="draw every N-th frame (0: no pictures; default 4)")
     p.add_argument("--noise", choices=("oracle", "camera"), default="camera",
                    help="perception stand-in for the runtime's inputs (default camera)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
+    p.add_argument("--threads", type=at_least(1), default=None,
+                   help="onnxruntime intra-op threads (default: all cores)")
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32", help="graphs to run (default fp32)")
     p.set_defaults(func=run)
 
@@ -53,7 +58,9 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
     from sparseworld.runtime.frames import build_frame, keyframe_steps
     from sparseworld.runtime.scenes import load_scene, scene_files
 
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out)
+    for old in [*out.glob("*_[0-9][0-9][0-9].png"), *out.glob("*.gif")]:  # a previous run's pictures
+        old.unlink()
     files = [f for d in folders for f in scene_files(d)]
     scenes = [load_scene(f) for f in files]
     fcfg = runtime.cfg.frame_config(ground_truth=False)
@@ -105,6 +112,8 @@ def print_summary(summary: dict) -> None:
         print(f"warning: {summary['dropped']['agents']} agents and {summary['dropped']['map']} map elements in range "
               "did not fit the model's slots (per frame: 'dropped' in results.jsonl)", file=sys.stderr)
     print(f"results: {summary['results']}")
+    if summary["pngs"]:
+        print(f"pictures: {len(summary['pngs'])} PNG files in {summary['results'].parent}")
     for g in summary["gifs"]:
         print(f"animation: {g}")
 
@@ -114,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
     from sparseworld.runtime.runtime import Runtime
 
     runtime = Runtime.from_artifacts(args.artifacts, threads=args.threads, precision=args.precision)
+    warn_if_stale(runtime.manifest)
     noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
     print_summary(stream(runtime, args.scenes, args.out, args.every, noise))
     return 0

@@ -192,8 +192,6 @@ def test_bench_reports_a_failing_backend_and_refuses_bad_rounds(tiny_artifacts, 
     assert main(["bench", "--artifacts", str(tiny_artifacts[0]), "--out", str(out), "--frames", "2", "--rounds", "3",
                  "--no-sweeps"]) == 1
     assert "--rounds must be between 1 and --frames (2), got 3" in capsys.readouterr().err and not out.exists()
-    assert main(["bench", "--artifacts", str(tiny_artifacts[0]), "--out", str(out), "--memory-runs", "0"]) == 1
-    assert "--memory-runs must be at least 1, got 0" in capsys.readouterr().err and not out.exists()
     # no int8 graphs in the tiny export: the fast path's process fails at load
     assert main(["bench", "--artifacts", str(tiny_artifacts[0]), "--out", str(out), "--frames", "2", "--rounds", "2",
                  "--warmup", "0", "--no-sweeps", "--backends", "runtime-fast", "runtime-fp32"]) == 0

@@ -12,7 +12,7 @@ from conftest import NGSIM_TRAIN, NUSCENES, NUSCENES_0061
 from sparseworld.cli import build_parser, main
 from sparseworld.runtime.scenes import read_pickle, write_scene
 
-SUBCOMMANDS = ["data", "train", "export", "run", "eval", "bench", "demo"]
+SUBCOMMANDS = ["data", "train", "export", "run", "parity", "eval", "bench", "demo"]
 
 
 @pytest.mark.parametrize("argv", [[c] for c in SUBCOMMANDS] + [["data", "check"], ["data", "sumo"], ["data", "show"]])
@@ -61,6 +61,85 @@ def test_data_show_draws_a_png(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_data_show_refuses_a_time_outside_the_scene_and_makes_the_out_folder(tmp_path, capsys):
+    assert main(["data", "show", str(NUSCENES_0061), "--time", "500", "--out", str(tmp_path / "f.png")]) == 1
+    assert "--time 500.0: outside the scene's [0, 19.0] s" in capsys.readouterr().err
+    out = tmp_path / "new" / "folder" / "f.png"
+    assert main(["data", "show", str(NUSCENES_0061), "--time", "3", "--out", str(out)]) == 0 and out.is_file()
+
+
+def test_data_check_points_at_subfolders_that_hold_the_scenes(tmp_path, capsys):
+    (tmp_path / "train").mkdir()
+    shutil.copy(NUSCENES_0061, tmp_path / "train")
+    assert main(["data", "check", str(tmp_path)]) == 1
+    assert "holds no scene files (*.pkl); its subfolders train do: name them" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["export", "--out", "x", "--val-frames", "0"], "argument --val-frames: must be at least 1, got 0"),
+    (["export", "--out", "x", "--val-scenes", "-1"], "argument --val-scenes: must be at least 1, got -1"),
+    (["export", "--out", "x", "--opset", "12"], "argument --opset: must be at least 17, got 12"),
+    (["export", "--out", "x", "--fast-topk", "0"], "argument --fast-topk: must be at least 1, got 0"),
+    (["run", "--artifacts", "a", "--scenes", "s", "--out", "o", "--every", "-1"],
+     "argument --every: must be at least 0, got -1"),
+    (["run", "--artifacts", "a", "--scenes", "s", "--out", "o", "--threads", "0"],
+     "argument --threads: must be at least 1, got 0"),
+    (["bench", "--artifacts", "a", "--out", "o", "--memory-runs", "0"], "argument --memory-runs: must be at least 1"),
+    (["data", "sumo", "--out", "o", "--scenes", "0"], "argument --scenes: must be at least 1, got 0"),
+    (["export", "--out", "x", "--val-frames", "two"], "argument --val-frames: not an integer: 'two'"),
+])
+def test_counts_out_of_range_are_refused_when_the_options_are_read(argv, message, capsys):
+    with pytest.raises(SystemExit) as done:
+        main(argv)
+    assert done.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_export_refuses_more_fast_path_slots_than_the_model_has_before_exporting(tmp_path):
+    pytest.importorskip("torch")
+    from sparseworld.export.artifacts import export_artifacts
+    from sparseworld.runtime.config import get_config
+    from sparseworld.runtime.errors import SparseWorldError
+    cfg = get_config("tiny")
+    with pytest.raises(SparseWorldError, match=r"--fast-topk 65: K must be in \[1, 64\], the agent slots of config "
+                                               r"'tiny'"):
+        export_artifacts(cfg, {}, tmp_path / "a", [NUSCENES], {}, fast_topk=65)
+    with pytest.raises(SparseWorldError, match=r"validation needs at least 1 scene and 1 frame"):
+        export_artifacts(cfg, {}, tmp_path / "a", [NUSCENES], {}, val_frames=0)
+    assert not (tmp_path / "a").exists()
+
+
+def test_eval_refuses_weights_no_chosen_predictor_uses(tmp_path, capsys):
+    assert main(["eval", "--scenes", str(NUSCENES_0061), "--out", str(tmp_path / "e"), "--artifacts", "x"]) == 1
+    assert "--artifacts is for --predictor runtime, which is not among --predictor" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
+
+
+def test_parity_names_a_missing_checkpoint(tiny_artifacts, tmp_path, capsys):
+    missing = tmp_path / "nope.safetensors"
+    assert main(["parity", "--artifacts", str(tiny_artifacts[0]), "--checkpoint", str(missing), "--out",
+                 str(tmp_path / "p")]) == 1
+    assert f"artifact {missing}: checkpoint: not found" in capsys.readouterr().err
+
+
+def test_run_refuses_a_file_as_its_out_folder(tiny_artifacts, tmp_path, capsys):
+    (tmp_path / "f.png").write_bytes(b"x")
+    assert main(["run", "--artifacts", str(tiny_artifacts[0]), "--scenes", str(NUSCENES_0061), "--out",
+                 str(tmp_path / "f.png")]) == 1
+    assert f"--out {tmp_path / 'f.png'}: is a file, not a folder" in capsys.readouterr().err
+
+
+def test_artifacts_from_other_code_get_a_warning(tiny_artifacts, capsys):
+    from sparseworld.cliargs import warn_if_stale
+    from sparseworld.runtime.manifest import load_manifest
+    manifest = load_manifest(tiny_artifacts[0])
+    warn_if_stale(manifest)
+    assert capsys.readouterr().err == ""
+    manifest.data["versions"] = {**manifest.data["versions"], "sparseworld_source": "ab" * 32}
+    warn_if_stale(manifest)
+    err = capsys.readouterr().err
+    assert err.startswith(f"warning: {manifest.folder} was exported by other code") and "source abababababab" in err
+
+
 def test_console_script_runs():
     exe = shutil.which("sparseworld", path=str(__import__("pathlib").Path(sys.executable).parent))
     assert exe, "the sparseworld console script is not installed next to this python"
@@ -85,6 +164,11 @@ def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_pa
     assert f"warning: {dropped} agents and 0 map elements in range did not fit the model's slots" in captured.err
     assert "39 frames of 1 scenes; ATS chose" in captured.out
     assert (out / "scene-0061.gif").read_bytes()[:3] == b"GIF" and len(list(out.glob("*.png"))) == 2
+    assert "pictures: 2 PNG files in" in captured.out
+    # again into the same folder without pictures: the first run's are gone, not mixed in
+    assert main(["run", "--artifacts", str(tiny_artifacts[0]), "--scenes", str(scenes), "--out", str(out),
+                 "--noise", "oracle", "--every", "0"]) == 0
+    assert not list(out.glob("*.png")) and not list(out.glob("*.gif"))
 
 
 def test_the_demo_reuses_a_cached_export_only_from_the_same_code(tiny_artifacts, tmp_path):
