@@ -4,10 +4,10 @@ from __future__ import annotations
 import functools
 import os
 import platform
-from importlib.metadata import version
 
 import numpy as np
 
+from sparseworld import installed_versions
 from sparseworld.bench.measure import call_seconds
 
 _FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
@@ -25,12 +25,7 @@ def machine_info() -> dict:
                     flags = set(line.split(":", 1)[1].split())
     except OSError:
         pass
-    libs = {}
-    for pkg in ("sparseworld", "numpy", "onnxruntime", "onnx", "torch", "python-fcl"):
-        try:
-            libs[pkg] = version(pkg)
-        except Exception:  # not installed
-            libs[pkg] = None
+    libs = installed_versions(("sparseworld", "numpy", "onnxruntime", "onnx", "torch", "python-fcl"))
     return {"cpu": model, "flags": [f for f in _FLAGS if f in flags], "cores": os.cpu_count(),
             "python": platform.python_version(), "libraries": libs,
             "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_CORETYPE") if k in os.environ}}

@@ -11,12 +11,12 @@ import os
 import platform
 import sys
 from dataclasses import dataclass, replace
-from importlib.metadata import version
 from pathlib import Path
 from typing import Callable
 
 import onnx
 
+from sparseworld import installed_versions
 from sparseworld.models.runner import TorchRunner
 from sparseworld.models.stages import STAGE_CLASSES, Stage
 from sparseworld.paths import export_source_digest
@@ -42,13 +42,8 @@ class ExportResult:
 
 
 def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version(), "sparseworld_source": export_source_digest()}
-    for pkg in ("sparseworld", "torch", "onnx", "onnxruntime", "onnxscript", "numpy"):
-        try:
-            out[pkg] = version(pkg)
-        except Exception:  # not installed as a distribution
-            out[pkg] = "unknown"
-    return out
+    return {"python": platform.python_version(), "sparseworld_source": export_source_digest(),
+            **installed_versions(("sparseworld", "torch", "onnx", "onnxruntime", "onnxscript", "numpy"))}
 
 
 def _stage_entry(folder: Path, file: str, stage: str, cfg: ModelConfig) -> dict:

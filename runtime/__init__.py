@@ -8,8 +8,8 @@ from .errors import ArtifactError, FrameError, SceneError, SparseWorldError
 from .frames import Frame, FrameConfig, build_frame, keyframe_steps
 from .noise import NoiseConfig
 from .runtime import Runtime, StepResult
-from .scenes import Scene, iter_scenes, load_scene, scene_files
+from .scenes import Scene, load_scene, scene_files
 
 __all__ = ["ArtifactError", "Frame", "FrameConfig", "FrameError", "NoiseConfig", "Runtime", "Scene", "SceneError",
-           "SparseWorldError", "StepResult", "build_frame", "iter_scenes", "keyframe_steps", "load_scene",
+           "SparseWorldError", "StepResult", "build_frame", "keyframe_steps", "load_scene",
            "scene_files"]

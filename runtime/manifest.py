@@ -64,7 +64,7 @@ class Manifest:
         return tuple(self.data.get("fast_path", {}).get("stages", {}))
 
 
-def load_manifest(folder: str | Path, check_hashes: bool = True) -> Manifest:
+def load_manifest(folder: str | Path) -> Manifest:
     """Read and check ``folder/manifest.json`` (see the module docstring for what is refused)."""
     folder = Path(folder)
     path = folder / MANIFEST
@@ -75,10 +75,10 @@ def load_manifest(folder: str | Path, check_hashes: bool = True) -> Manifest:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise ArtifactError(str(path), "json", f"unreadable: {exc}") from exc
-    return check_manifest(folder, data, check_hashes)
+    return check_manifest(folder, data)
 
 
-def check_manifest(folder: Path, data: dict, check_hashes: bool = True) -> Manifest:
+def check_manifest(folder: Path, data: dict) -> Manifest:
     """Check manifest contents against the files in ``folder`` and this package's contracts."""
     path = folder / MANIFEST
     if not isinstance(data, dict) or data.get("format") != FORMAT:
@@ -97,15 +97,17 @@ def check_manifest(folder: Path, data: dict, check_hashes: bool = True) -> Manif
     for precision, table in stages.items():
         if precision not in PRECISIONS:
             raise ArtifactError(str(path), f"stages.{precision}", f"unknown precision (expected {PRECISIONS})")
-        _check_stages(folder, path, f"stages.{precision}", table, cfg, check_hashes,
+        _check_stages(folder, path, f"stages.{precision}", table, cfg,
                       tuple(CONTRACTS) if precision == "fp32" else ())
     fast = data.get("fast_path")
     if fast is not None:
+        if not isinstance(fast, dict) or not isinstance(fast.get("stages", {}), dict):
+            raise ArtifactError(str(path), "fast_path", "must be {topk_agents, stages: {precision: stages}}")
         fast_cfg = _fast_config(path, cfg, fast)
         for precision, table in fast.get("stages", {}).items():
             if precision not in PRECISIONS:
                 raise ArtifactError(str(path), f"fast_path.stages.{precision}", "unknown precision")
-            _check_stages(folder, path, f"fast_path.stages.{precision}", table, fast_cfg, check_hashes, FAST_STAGES)
+            _check_stages(folder, path, f"fast_path.stages.{precision}", table, fast_cfg, FAST_STAGES)
     return Manifest(folder, data, cfg)
 
 
@@ -116,8 +118,9 @@ def _fast_config(path: Path, cfg: ModelConfig, fast: dict) -> ModelConfig:
     return replace(cfg, num_agents=k)
 
 
-def _check_stages(folder: Path, path: Path, where: str, table: dict, cfg: ModelConfig, check_hashes: bool,
-                  required: tuple[str, ...]):
+def _check_stages(folder: Path, path: Path, where: str, table: dict, cfg: ModelConfig, required: tuple[str, ...]):
+    if not isinstance(table, dict):
+        raise ArtifactError(str(path), where, f"must map stages to their entries, got {type(table).__name__}")
     missing = [s for s in required if s not in table]
     if missing:
         raise ArtifactError(str(path), where, f"missing stage(s) {missing}")
@@ -127,14 +130,19 @@ def _check_stages(folder: Path, path: Path, where: str, table: dict, cfg: ModelC
     root = folder.resolve()
     for stage in table:
         entry = table[stage]
+        if not isinstance(entry, dict):
+            raise ArtifactError(str(path), f"{where}.{stage}", f"must be an entry (file, sha256, interface), got "
+                                f"{type(entry).__name__}")
         name = entry.get("file", "")
+        if not isinstance(name, str) or not name:
+            raise ArtifactError(str(path), f"{where}.{stage}.file", f"must be a file name, got {name!r}")
         file = (folder / name).resolve()
         if Path(name).is_absolute() or root not in file.parents:
             raise ArtifactError(str(path), f"{where}.{stage}.file",
                                 f"{name!r} points outside the artifact folder")
         if not file.is_file():
             raise ArtifactError(str(file), "file", f"missing (listed for stage {stage})")
-        if check_hashes and sha256_file(file) != entry.get("sha256"):
+        if sha256_file(file) != entry.get("sha256"):
             raise ArtifactError(str(file), "sha256", "does not match the manifest: the file changed or is corrupt")
         expected = interface(stage, cfg)
         for side in ("inputs", "outputs"):

@@ -35,8 +35,10 @@ from .frames import AgentSet, MapSet
 from .spec import (AGENT_ANCHOR_DIM, ANCHOR_LOG_SIZE, ANCHOR_SIN_COS, ANCHOR_VXY, ANCHOR_XY, FORECAST_STEPS,
                    KEYFRAME_DT, MOTION_STEPS, PLAN_STEPS)
 
-# The ego plan candidates of the model, in this order: the baseline head's plan, the plan of
-# the Future Motion Planner, the refined plan, and the one Adaptive Trajectory Selection picks.
+# The ego plan candidates of the model, in this order: the baseline head's plan, the future
+# plan (the rollout's predicted ego positions, continued by the last Future Motion Planner
+# plan: runtime.future_trajectory), the refined plan, and the one Adaptive Trajectory
+# Selection picks.
 PLAN_CANDIDATES = ("base", "future", "refined", "selected")
 
 # Seconds of each forecast horizon: the current frame, then the FORECAST_STEPS future ones.

@@ -254,16 +254,14 @@ class Obstacles:
         return out.reshape(ego.shape[:-1] + (2,)), hit.reshape(ego.shape[:-1])
 
 
-def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[EgoObjects],
-               seps: list[np.ndarray] | None = None) -> np.ndarray:
+def collisions(forecasts: list[Obstacles], egos: np.ndarray, ego_objects: list[EgoObjects]) -> np.ndarray:
     """``[C, P]``: does ego box ``egos[c, t]`` overlap an agent box of any forecast at step t? fcl's
-    collision query decides every pair the separation screen leaves (``seps``: per forecast,
-    separations ``[C, P, K]``, if made already), until a step's first hit. No broadphase manager:
-    the screen already is one, and building a manager per step cost more than the few queries."""
+    collision query decides every pair the separation screen leaves, until a step's first hit. No
+    broadphase manager: the screen already is one, and building a manager per step cost more than
+    the few queries."""
     egos = egos.reshape(-1, *egos.shape[-2:])
-    seps = seps or separations(egos, forecasts)
     hit = np.zeros(egos.shape[:2], bool)
-    for f, sep in zip(forecasts, seps):
+    for f, sep in zip(forecasts, separations(egos, forecasts)):
         for c, t, k in np.argwhere(near_each(sep, f.mask, 0.0)).tolist():
             if not hit[c, t]:
                 hit[c, t] = _overlaps(ego_objects[c][t], f.object(t, k))

@@ -21,7 +21,7 @@ import pickle
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -160,12 +160,6 @@ def scene_files(folder: str | Path) -> list[Path]:
         raise SceneError(str(folder), "folder", "holds no scene files (*.pkl)" + (
             f"; its subfolders {', '.join(inner)} do: name them" if inner else ""))
     return files
-
-
-def iter_scenes(folder: str | Path) -> Iterator[Scene]:
-    """Load every scene of a folder, in file order."""
-    for f in scene_files(folder):
-        yield load_scene(f)
 
 
 # --------------------------------------------------------------------------------------

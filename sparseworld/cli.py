@@ -11,7 +11,7 @@ from pathlib import Path
 
 from sparseworld import __version__, cmd_demo, cmd_export, cmd_parity, cmd_run
 from sparseworld.bench import command as bench_command
-from sparseworld.cliargs import at_least
+from sparseworld.cliargs import NOISE_CHOICES, at_least, noise_config
 from sparseworld.paths import shipped_checkpoint
 from sparseworld.runtime.errors import SparseWorldError
 
@@ -68,7 +68,7 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--time", type=float, default=None,
                    help="seconds into the scene, within its duration; the nearest keyframe is drawn (default: the "
                         "middle)")
-    v.add_argument("--noise", choices=("oracle", "camera"), default="oracle",
+    v.add_argument("--noise", choices=NOISE_CHOICES, default="oracle",
                    help="perception stand-in: exact boxes, or camera-like noise (default oracle)")
     v.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     v.add_argument("--out", type=Path, default=Path("frame.png"), help="PNG path (default frame.png)")
@@ -99,7 +99,6 @@ def _cmd_data_show(args: argparse.Namespace) -> int:
 
     from sparseworld.bev import draw_frame
     from sparseworld.runtime.frames import build_frame, keyframe_steps
-    from sparseworld.runtime.noise import NoiseConfig
     from sparseworld.runtime.scenes import load_scene
     scene = load_scene(args.scene)
     steps = keyframe_steps(scene)
@@ -109,7 +108,7 @@ def _cmd_data_show(args: argparse.Namespace) -> int:
         raise SparseWorldError(f"--time {args.time}: outside the scene's [0, {scene.duration:.1f}] s")
     else:
         step = int(steps[np.argmin(np.abs(scene.ts[steps] - args.time))])
-    noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
+    noise = noise_config(args.noise, args.seed)
     path = draw_frame(build_frame(scene, step, noise=noise), args.out)
     print(f"wrote {path}")
     return 0
@@ -131,7 +130,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes", nargs="+", type=Path, required=True, metavar="SRC",
                    help="folders of ScenarioNet *.pkl scenes, or single *.pkl files")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
-    p.add_argument("--noise", choices=("oracle", "camera"), default="oracle",
+    p.add_argument("--noise", choices=NOISE_CHOICES, default="oracle",
                    help="perception stand-in on the predictors' inputs; the ground truth stays exact "
                         "(default oracle)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
@@ -146,7 +145,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from sparseworld.evaluation.harness import PredictorUnavailable, make_predictor
     from sparseworld.evaluation.report import capacity_cuts
     from sparseworld.runtime.frames import FrameConfig
-    from sparseworld.runtime.noise import NoiseConfig
     from sparseworld.runtime.predictions import FORECAST_HORIZONS
     from sparseworld.tables import format_table
     frame_cfg = FrameConfig()
@@ -160,7 +158,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     except PredictorUnavailable as exc:
         print(f"sparseworld eval: error: {exc}", file=sys.stderr)
         return 2
-    noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
+    noise = noise_config(args.noise, args.seed)
     results = evaluate(args.scenes, predictors, EvalConfig(frame_cfg, noise))
     paths = write_report(results, args.out)
     heads = [f"{what} {t:.1f}s" for what in ("NDS", "map") for t in FORECAST_HORIZONS]

@@ -21,6 +21,15 @@ def at_least(low: int) -> Callable[[str], int]:
     return parse
 
 
+NOISE_CHOICES = ("oracle", "camera")
+
+
+def noise_config(name: str, seed: int = 0):
+    """The perception stand-in a ``--noise`` choice names: exact boxes, or camera-like noise."""
+    from sparseworld.runtime.noise import NoiseConfig
+    return NoiseConfig.camera_like(seed) if name == "camera" else NoiseConfig()
+
+
 def output_folder(path: Path) -> Path:
     """``path`` as a folder to write into (created), or a clear error if a file is in the way."""
     from sparseworld.runtime.errors import SparseWorldError

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from sparseworld.cliargs import at_least, export_is_current
+from sparseworld.cliargs import at_least, export_is_current, noise_config
 from sparseworld.paths import cache_dir, shipped_checkpoint, shipped_scenes
 
 
@@ -69,7 +69,6 @@ def cached_artifacts(checkpoint: Path | None, log=lambda s: print(s, file=sys.st
 
 def run(args: argparse.Namespace) -> int:
     from sparseworld.cmd_run import print_summary, stream
-    from sparseworld.runtime.noise import NoiseConfig
     from sparseworld.runtime.runtime import Runtime
 
     checkpoint = shipped_checkpoint("small")
@@ -79,5 +78,5 @@ def run(args: argparse.Namespace) -> int:
         checkpoint = None
     runtime = Runtime.from_artifacts(cached_artifacts(checkpoint))
     scenes = args.scenes or [shipped_scenes() / "nuscenes-mini"]
-    print_summary(stream(runtime, scenes, args.out, args.every, NoiseConfig.camera_like(0)))
+    print_summary(stream(runtime, scenes, args.out, args.every, noise_config("camera")))
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sparseworld.cliargs import warn_if_stale
+from sparseworld.cliargs import NOISE_CHOICES, noise_config, warn_if_stale
 from sparseworld.paths import shipped_checkpoint, shipped_scenes
 from sparseworld.runtime.errors import ArtifactError
 
@@ -28,7 +28,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes", type=Path, nargs="+", default=None, metavar="SRC",
                    help="folders of ScenarioNet *.pkl scenes, or single *.pkl files (default: every shipped "
                         "scene: nuScenes-mini, NGSIM train and val)")
-    p.add_argument("--noise", choices=("oracle", "camera"), default="camera",
+    p.add_argument("--noise", choices=NOISE_CHOICES, default="camera",
                    help="perception stand-in on the inputs (default camera)")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.set_defaults(func=run)
@@ -38,7 +38,6 @@ def run(args: argparse.Namespace) -> int:
     from sparseworld.export.parity import run_parity, write_parity
     from sparseworld.models.predictor import eager_runtime
     from sparseworld.runtime.manifest import sha256_file
-    from sparseworld.runtime.noise import NoiseConfig
     from sparseworld.runtime.runtime import Runtime
 
     ckpt = args.checkpoint or shipped_checkpoint("small")
@@ -50,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     if exported_from != sha256_file(ckpt):
         raise ArtifactError(str(args.artifacts / "manifest.json"), "weights.sha256",
                             f"the artifacts were not exported from {ckpt}; pass --checkpoint with their checkpoint")
-    noise = NoiseConfig.camera_like(0) if args.noise == "camera" else NoiseConfig()
+    noise = noise_config(args.noise)
     report = run_parity(eager_runtime(ckpt), candidate, args.scenes or default_scenes(), noise)
     setup = {"reference": f"PyTorch eager, {ckpt}", "candidate": f"onnxruntime, {args.artifacts}",
              "noise": args.noise}

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sparseworld.cliargs import at_least, output_folder, warn_if_stale
+from sparseworld.cliargs import NOISE_CHOICES, at_least, noise_config, output_folder, warn_if_stale
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True,
                    help="output folder (created; a previous run's results and pictures there are replaced)")
     p.add_argument("--every", type=at_least(0), default=4, help="draw every N-th frame (0: no pictures; default 4)")
-    p.add_argument("--noise", choices=("oracle", "camera"), default="camera",
+    p.add_argument("--noise", choices=NOISE_CHOICES, default="camera",
                    help="perception stand-in for the runtime's inputs (default camera)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument("--threads", type=at_least(1), default=None,
@@ -119,11 +119,10 @@ def print_summary(summary: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sparseworld.runtime.noise import NoiseConfig
     from sparseworld.runtime.runtime import Runtime
 
     runtime = Runtime.from_artifacts(args.artifacts, threads=args.threads, precision=args.precision)
     warn_if_stale(runtime.manifest)
-    noise = NoiseConfig.camera_like(args.seed) if args.noise == "camera" else NoiseConfig()
+    noise = noise_config(args.noise, args.seed)
     print_summary(stream(runtime, args.scenes, args.out, args.every, noise))
     return 0

@@ -202,6 +202,12 @@ def test_paired_bootstrap_interval():
     assert 0.0 < low < 0.25 < high and high - low == pytest.approx(2 * 1.96 * np.sqrt(0.25 * 0.75 / 40), rel=0.3)
     # a statistic every resample moves the same way (here: the share of distinct frames) has no interval
     assert paired_interval(30, lambda idx: len(np.unique(idx)) / 30) is None
+    # undefined where the resample lacks frames 0-2 (about 4% of the resamples): those are left out
+    d = np.r_[np.ones(10), np.zeros(30)]
+    some = paired_interval(len(d), lambda idx: d[idx].mean() if np.isin([0, 1, 2], idx).any() else None)
+    assert some is not None and some[0] < 0.25 < some[1]
+    # undefined where it lacks frame 0 (about 36%): no interval rather than one of the other resamples
+    assert paired_interval(len(d), lambda idx: d[idx].mean() if 0 in idx else None) is None
 
 
 def test_a_perfect_motion_gives_zero_ade_and_full_epa():

@@ -171,6 +171,9 @@ def test_failed_export_leaves_no_manifest(tmp_path, monkeypatch):
     ("outside", r"manifest\.json: stages\.fp32\.planning_refiner\.file: '\.\./x\.onnx' points outside"),
     ("truncated", r"future_planner\.onnx: onnx: onnxruntime cannot load it"),
     ("config_key", r"manifest\.json: config: model config: unknown keys \['bogus'\]"),
+    ("entry", r"manifest\.json: stages\.fp32\.dreamer_step: must be an entry \(file, sha256, interface\), got str"),
+    ("table", r"manifest\.json: stages\.fp32: must map stages to their entries, got list"),
+    ("file_type", r"manifest\.json: stages\.fp32\.planning_refiner\.file: must be a file name, got 7"),
 ])
 def test_broken_artifacts_are_refused_naming_file_and_field(exported, tmp_path, breakage, match):
     out, _, _ = exported
@@ -192,6 +195,12 @@ def test_broken_artifacts_are_refused_naming_file_and_field(exported, tmp_path, 
         fp32["future_planner"]["sha256"] = sha256_file(dst / "future_planner.onnx")
     elif breakage == "config_key":
         data["config"]["bogus"] = 1
+    elif breakage == "entry":
+        fp32["dreamer_step"] = "x"
+    elif breakage == "table":
+        data["stages"]["fp32"] = list(fp32)
+    elif breakage == "file_type":
+        fp32["planning_refiner"]["file"] = 7
     (dst / MANIFEST).write_text(json.dumps(data))
     with pytest.raises(ArtifactError, match=match):
         OrtRunner(load_manifest(dst))

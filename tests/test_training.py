@@ -293,6 +293,19 @@ def test_train_names_the_command_that_makes_missing_default_sumo_scenes(tmp_path
     assert load_checkpoint(tmp_path / "m.safetensors")[2]["train_config"]["refiner_data"] == []
 
 
+def test_training_sources_name_offsets_that_are_not_integers_or_that_no_scene_has():
+    from sparseworld.models.training.loop import parse_sources
+    from sparseworld.runtime.config import get_config
+    from sparseworld.runtime.errors import SparseWorldError
+    cfg = get_config("tiny")
+    keys = parse_sources((f"{NGSIM_SCENE}@0,4",), cfg, (0,))
+    assert [k.offset for k in keys] == [0, 4]
+    with pytest.raises(SparseWorldError, match=r"@0,5: no scene there has keyframe offset\(s\) \[5\]"):
+        parse_sources((f"{NGSIM_SCENE}@0,5",), cfg, (0,))
+    with pytest.raises(SparseWorldError, match=r"@x: the keyframe offsets after '@' must be integers"):
+        parse_sources((f"{NGSIM_SCENE}@x",), cfg, (0,))
+
+
 def test_training_state_refuses_a_model_checkpoint(cache, tmp_path):
     from sparseworld.runtime.errors import SparseWorldError
     t = Trainer(_config(cache, stages=(1,), steps=(1, 1, 1)), tmp_path / "m.safetensors", threads=1, progress=False)

@@ -75,10 +75,6 @@ class SequenceKey:
     file: str
     offset: int
 
-    @property
-    def label(self) -> str:
-        return f"{Path(self.file).stem}@{self.offset}"
-
 
 def discover(sources: list[str | Path]) -> list[Path]:
     """Scene files of the sources (folders of ``*.pkl`` or single files), sorted per source, deduplicated."""
@@ -244,7 +240,8 @@ def record_at(seq: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
 
 
 def collate(records: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
-    """Records -> a batch of torch tensors (float64 host fields become float32 except poses and times)."""
+    """Records -> a batch of torch tensors of the records' dtypes (``record_at`` builds them in
+    float32, but for the float64 poses and times)."""
     out = {}
     for k in records[0]:
         arr = np.stack([r[k] for r in records])

@@ -154,8 +154,16 @@ def parse_sources(sources: tuple[str, ...], cfg: ModelConfig, oracle_offsets: tu
     keys: list[SequenceKey] = []
     for src in sources:
         path, _, offs = src.partition("@")
-        offsets = tuple(int(k) for k in offs.split(",")) if offs else (0, 1, 2, 3, 4)
-        keys += sequence_keys(discover([path]), DataConfig(offsets=offsets, oracle_offsets=oracle_offsets), cfg)
+        try:
+            offsets = tuple(int(k) for k in offs.split(",")) if offs else (0, 1, 2, 3, 4)
+        except ValueError:
+            raise SparseWorldError(f"{src}: the keyframe offsets after '@' must be integers, e.g. {path}@0,2") from None
+        found = sequence_keys(discover([path]), DataConfig(offsets=offsets, oracle_offsets=oracle_offsets), cfg)
+        unused = sorted(set(offsets) - {k.offset for k in found}) if offs else []
+        if unused:  # offsets at or beyond every scene's keyframe stride (e.g. 2 Hz sources have only offset 0)
+            raise SparseWorldError(f"{src}: no scene there has keyframe offset(s) {unused} (offsets run below the "
+                                   "scene's keyframe stride: 0-4 at 10 Hz, 0 at 2 Hz)")
+        keys += found
     return list(dict.fromkeys(keys))
 
 
@@ -315,19 +323,8 @@ class Objective(nn.Module):
             base = self.baseline(batch, past)
         features = _tokens(base["planner_agent_feature"], base["planner_map_feature"],
                            base["planner_ego_feature"]).detach().numpy()
-        agent_ok = batch["agent_mask"] & (batch["track_id"] >= 0)
-        status_target = batch["ego_status"][:, STATUS_TARGET]
         if self.stage == 1:
-            logs["motion_reg"], logs["motion_cls"] = L.motion_loss(base["motion"], base["motion_score"],
-                                                                   batch["agent_future"], batch["agent_future_mask"],
-                                                                   agent_ok, batch["agent_class"], w.motion_pedestrian)
-            logs["plan_reg"], logs["plan_cls"] = L.plan_loss(base["plan"], base["plan_score"], batch["command"],
-                                                             batch["ego_future"], batch["ego_future_mask"])
-            logs["plan_status"] = L.status_loss(base["plan_status"], status_target)
-            loss = (w.motion_reg * logs["motion_reg"] + w.motion_cls * logs["motion_cls"]
-                    + w.plan_reg * logs["plan_reg"] + w.plan_cls * logs["plan_cls"]
-                    + w.plan_status * logs["plan_status"])
-            return loss, logs, features
+            return motion_plan_losses(base, base, batch, w, logs), logs, features
         streams, rows, records = host
         push_history(streams, rows, records, features, cfg, seed=True)
         with torch.set_grad_enabled(grad and self.stage == 2):
@@ -444,13 +441,7 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
     # the learned modes alone: winner-take-all with the forecast mode among them did worse (run14)
     motion = dict(zip(mr.contract.output_names, mr(*[feeds[k] for k in mr.contract.input_names], learned_only=True)))
     plan = dict(zip(pr.contract.output_names, pr(*[feeds[k] for k in pr.contract.input_names])))
-    agent_ok = batch["agent_mask"] & (batch["track_id"] >= 0)
-    logs["motion_reg"], logs["motion_cls"] = L.motion_loss(motion["motion"], motion["motion_score"],
-                                                           batch["agent_future"], batch["agent_future_mask"], agent_ok,
-                                                           batch["agent_class"], w.motion_pedestrian)
-    logs["plan_reg"], logs["plan_cls"] = L.plan_loss(plan["plan"], plan["plan_score"], batch["command"],
-                                                     batch["ego_future"], batch["ego_future_mask"])
-    logs["plan_status"] = L.status_loss(plan["plan_status"], batch["ego_status"][:, STATUS_TARGET])
+    loss = motion_plan_losses(motion, plan, batch, w, logs)
     trajs, probs = L.command_plans(plan["plan"], plan["plan_score"], batch["command"])
     pick = probs.detach().argmax(-1)
     selected = trajs[torch.arange(trajs.shape[0]), pick]  # [B, P, 2]
@@ -463,8 +454,21 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
         sav = sav_vectors(selected, batch["ego_size"], batch["center_offset"], boxes.detach(), obstacle, tc.theta)
         per_forecast.append(safety_critical_loss(sav))
     logs["scl"] = torch.stack(per_forecast).amax(0).mean()
+    return loss + w.scl * logs["scl"]
+
+
+def motion_plan_losses(motion: dict, plan: dict, batch: dict, w: L.LossWeights, logs: dict) -> torch.Tensor:
+    """SparseDrive's motion and planning losses (stage 1 on the baseline head's outputs, stage 3 on
+    the refiners'), logged and weighted."""
+    agent_ok = batch["agent_mask"] & (batch["track_id"] >= 0)
+    logs["motion_reg"], logs["motion_cls"] = L.motion_loss(motion["motion"], motion["motion_score"],
+                                                           batch["agent_future"], batch["agent_future_mask"], agent_ok,
+                                                           batch["agent_class"], w.motion_pedestrian)
+    logs["plan_reg"], logs["plan_cls"] = L.plan_loss(plan["plan"], plan["plan_score"], batch["command"],
+                                                     batch["ego_future"], batch["ego_future_mask"])
+    logs["plan_status"] = L.status_loss(plan["plan_status"], batch["ego_status"][:, STATUS_TARGET])
     return (w.motion_reg * logs["motion_reg"] + w.motion_cls * logs["motion_cls"] + w.plan_reg * logs["plan_reg"]
-            + w.plan_cls * logs["plan_cls"] + w.plan_status * logs["plan_status"] + w.scl * logs["scl"])
+            + w.plan_cls * logs["plan_cls"] + w.plan_status * logs["plan_status"])
 
 
 # --------------------------------------------------------------------------------------

@@ -9,8 +9,11 @@ the TP-error miss rate read ranked detections along a precision-recall curve), a
 resampled values are biased (a resample holds about 63% of the frames, some twice), so the
 interval is the bias-corrected and accelerated one (BCa, Efron 1987; acceleration from the
 leave-one-frame-out jackknife). Where every resample falls on one side of the full-sample
-difference there is no such interval, and none is reported. An interval that holds 0 means
-the evaluation cannot tell the two apart at its size.
+difference there is no such interval, and none is reported. A resample on which the
+difference has no value (a class absent from the frames drawn) is left out; where more than
+``1 - MIN_DEFINED`` of them are, no interval is reported either, as it would describe only
+the resamples that hold the class. An interval that holds 0 means the evaluation cannot tell
+the two apart at its size.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ import numpy as np
 
 DRAWS = 500
 LEVEL = 0.95
+MIN_DEFINED = 0.9  # share of the resamples on which the difference must have a value
 SEED = 0
 
 
@@ -43,13 +47,16 @@ def difference_of(ours: Scored, theirs: Scored, read: Callable[[Any], float | No
 def paired_interval(frames: int, difference: Callable[[np.ndarray], float | None],
                     draws: int = DRAWS) -> list[float] | None:
     """BCa ``[low, high]`` of ``difference(frame indices)``; None without frames, without a value
-    on all frames, or when the resamples do not straddle it."""
+    on all frames, with a value on fewer than ``MIN_DEFINED`` of the resamples, or when the
+    resamples do not straddle it."""
     if frames == 0 or (full := difference(np.arange(frames))) is None:
         return None
     rng = np.random.default_rng(SEED)
     values = np.array([v for v in (difference(rng.integers(0, frames, frames)) for _ in range(draws))
                        if v is not None and np.isfinite(v)])
-    below = np.mean(values < full) + 0.5 * np.mean(values == full) if len(values) else 0.0
+    if len(values) < MIN_DEFINED * draws:
+        return None
+    below = np.mean(values < full) + 0.5 * np.mean(values == full)
     if not 0.0 < below < 1.0:
         return None
     normal = NormalDist()
