@@ -41,6 +41,7 @@ def frame_record(frame, result) -> dict:
         "scene": frame.scene_id, "step": frame.step, "time": round(frame.timestamp, 3),
         "agents": frame.agents.count, "map": frame.map.count,
         "dropped": {"agents": frame.agents.dropped, "map": frame.map.dropped},
+        "perception": vars(frame.perception),
         "selected": sel.selected, "all_collide": sel.all_collide, "adjusted_collides": sel.adjusted_collides,
         "candidates": {n: {"scl": round(c.scl, 4), "collides": c.collides,
                            "collision_steps": np.flatnonzero(c.collision_steps).tolist()}
@@ -68,6 +69,7 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
     choices, timings, gifs, pngs_all = Counter(), [], [], []
     avoided = all_collide = 0
     dropped = Counter()  # instances in range beyond the model's slots (the lowest scores are cut)
+    perceived = Counter()  # what the perception stand-in missed or made up
     with open(out / "results.jsonl", "w") as log, \
             tqdm(total=sum(map(len, steps)), desc="run", unit="frame", disable=not progress, file=sys.stderr) as bar:
         for scene, scene_steps in zip(scenes, steps):
@@ -77,6 +79,7 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
                 frame = build_frame(scene, int(step), fcfg, noise)
                 result = runtime.step(frame)
                 dropped.update(agents=frame.agents.dropped, map=frame.map.dropped)
+                perceived.update(vars(frame.perception))
                 log.write(json.dumps(frame_record(frame, result)) + "\n")
                 sel = result.selection
                 choices[sel.selected] += 1
@@ -95,7 +98,7 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
     latency = {k: float(np.median([t[k] for t in timings])) for k in keys}
     return {"frames": len(timings), "scenes": len(scenes), "choices": dict(choices),
             "collisions_avoided": int(avoided), "all_collide": int(all_collide),
-            "dropped": {"agents": dropped["agents"], "map": dropped["map"]},
+            "dropped": {"agents": dropped["agents"], "map": dropped["map"]}, "perception": dict(perceived),
             "median_ms": latency, "results": out / "results.jsonl", "gifs": gifs, "pngs": pngs_all}
 
 
@@ -108,6 +111,10 @@ def print_summary(summary: dict) -> None:
           + ", ".join(f"{k} {v}" for k, v in sorted(summary["choices"].items()))
           + f"; collisions avoided (refined plan collided, selected did not): {summary['collisions_avoided']}; "
             f"frames where every candidate collided: {summary['all_collide']}")
+    p = summary["perception"]
+    if any(p.values()):
+        print(f"perception stand-in: {p['missed_agents']} agents and {p['missed_map']} map elements missed, "
+              f"{p['false_positives']} false positives (per frame: 'perception' in results.jsonl)")
     if any(summary["dropped"].values()):
         print(f"warning: {summary['dropped']['agents']} agents and {summary['dropped']['map']} map elements in range "
               "did not fit the model's slots (per frame: 'dropped' in results.jsonl)", file=sys.stderr)

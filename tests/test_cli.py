@@ -158,6 +158,7 @@ def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_pa
     lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert len(lines) == 39 and {x["scene"] for x in lines} == {"scene-0061"}
     assert all(x["selected"] in x["candidates"] and len(x["plan"]) == 6 for x in lines)
+    assert all(x["perception"] == {"missed_agents": 0, "false_positives": 0, "missed_map": 0} for x in lines)  # oracle
     dropped = sum(x["dropped"]["agents"] for x in lines)
     assert dropped > 0 and all(x["agents"] <= 64 for x in lines)
     captured = capsys.readouterr()
@@ -169,6 +170,15 @@ def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_pa
     assert main(["run", "--artifacts", str(tiny_artifacts[0]), "--scenes", str(scenes), "--out", str(out),
                  "--noise", "oracle", "--every", "0"]) == 0
     assert not list(out.glob("*.png")) and not list(out.glob("*.gif"))
+    capsys.readouterr()
+    # camera-like noise: what it missed and made up is counted per frame and in total
+    assert main(["run", "--artifacts", str(tiny_artifacts[0]), "--scenes", str(scenes), "--out", str(out),
+                 "--every", "0"]) == 0
+    lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    total = {k: sum(x["perception"][k] for x in lines) for k in ("missed_agents", "false_positives", "missed_map")}
+    assert total["missed_agents"] > 0 and total["false_positives"] > 0
+    assert (f"perception stand-in: {total['missed_agents']} agents and {total['missed_map']} map elements missed, "
+            f"{total['false_positives']} false positives") in capsys.readouterr().out
 
 
 def test_the_demo_reuses_a_cached_export_only_from_the_same_code(tiny_artifacts, tmp_path):
