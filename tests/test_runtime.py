@@ -12,7 +12,6 @@ from conftest import BLOCK_TORCH, NUSCENES, NUSCENES_0061, distance_to_polyline
 from sparseworld.runtime import FrameError, load_scene
 from sparseworld.runtime.config import get_config
 from sparseworld.runtime.frames import build_frame, keyframe_steps
-from sparseworld.runtime.geometry import to_local
 from sparseworld.runtime.imq import InstanceMemoryQueue
 from sparseworld.runtime.noise import NoiseConfig
 from sparseworld.runtime.safety import THETA, ego_boxes, sav_vectors, box_object, signed_distance
@@ -246,13 +245,24 @@ def test_runtime_matches_the_eager_pipeline(tiny_artifacts, tmp_path):
     assert "Same ATS selection on" in md_path.read_text()
 
 
-def test_host_geometry_of_the_rollout_is_float64():
+def test_host_geometry_of_the_rollout_is_float64(tiny_artifacts):
+    """After real frames the poses, the carried forecasts and the caches' geometry are float64
+    (the stages' tensors are float32; geometry that crosses frames must not be)."""
+    from sparseworld.runtime.runtime import Runtime
+
+    p = Runtime.from_artifacts(tiny_artifacts[0], threads=1).pipeline
     scene = load_scene(NUSCENES_0061)
-    frame = build_frame(scene, 50, CFG.frame_config(ground_truth=False))
-    assert frame.ego.pose.dtype == np.float64
-    q = InstanceMemoryQueue(CFG)
-    assert q.agent_anchor.dtype == np.float64 and q.pose.dtype == np.float64
-    np.testing.assert_allclose(to_local(scene.position[scene.sdc_index, 50, :2], frame.ego.pose), [0, 0], atol=1e-9)
+    fcfg = CFG.frame_config(ground_truth=False)
+    for step in keyframe_steps(scene, fcfg)[:3]:
+        frame = build_frame(scene, int(step), fcfg)
+        assert frame.ego.pose.dtype == np.float64
+        result = p.step(frame)
+    geometry = {"future_pose": result.future_pose, "forecast_agent_anchor": result.forecast_agent_anchor,
+                "forecast_map_points": result.forecast_map_points,
+                "history.pose": p.history.pose, "history.agent_anchor": p.history.agent_anchor,
+                "rollout.pose": p.rollout.pose, "rollout.agent_anchor": p.rollout.agent_anchor}
+    assert {k: v.dtype for k, v in geometry.items()} == {k: np.dtype(np.float64) for k in geometry}
+    assert p.history.pose[p.history.order()[-1]] == pytest.approx(frame.ego.pose)  # the frame's pose, unrounded
 
 
 def _fast_runner(stages, k):
