@@ -195,13 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    command = " ".join(filter(None, (args.command, getattr(args, "data_command", None))))
     try:
         return int(args.func(args) or 0)
-    except SparseWorldError as exc:
-        print(f"sparseworld {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    except ImportError as exc:
-        print(f"sparseworld {args.command}: {exc}", file=sys.stderr)
+    except (SparseWorldError, ImportError) as exc:
+        print(f"sparseworld {command}: error: {exc}", file=sys.stderr)
         return 1
 
 

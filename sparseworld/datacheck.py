@@ -52,7 +52,7 @@ def check_folders(folders: list[Path], quiet: bool = False) -> int:
         try:
             files = scene_files(folder)
         except SparseWorldError as exc:
-            print(f"error: {exc}", file=sys.stderr)
+            print(f"sparseworld data check: error: {exc}", file=sys.stderr)
             failures += 1
             continue
         summaries, errors = [], []

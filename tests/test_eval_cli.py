@@ -71,8 +71,20 @@ def test_camera_noise_degrades_the_inputs_but_not_the_truth(two_scenes, tmp_path
     assert 0.3 < now["mAP"] < 0.95 and now["mATE"] > 0.05  # noisy detections against exact truth
 
 
+def test_eager_defaults_to_the_shipped_checkpoint(two_scenes, tmp_path, monkeypatch):
+    from sparseworld.evaluation import harness
+    from sparseworld.paths import shipped_checkpoint
+    asked = {}
+
+    def fake(name, weights):
+        asked[name] = weights
+        raise harness.PredictorUnavailable("stop here")
+    monkeypatch.setattr(harness, "make_predictor", fake)
+    assert main(["eval", "--predictor", "eager", "--scenes", str(two_scenes), "--out", str(tmp_path / "o")]) == 2
+    assert asked["eager"]["checkpoint"] == shipped_checkpoint("small")
+
+
 @pytest.mark.parametrize("argv, code, needs", [
-    (["--predictor", "eager"], 2, "--predictor eager needs the trained PyTorch models"),
     (["--predictor", "copy-paste", "runtime"], 2, "--predictor runtime needs the exported ONNX artifacts"),
     (["--predictor", "eager", "--checkpoint", "model.safetensors"], 1, "model.safetensors: file: checkpoint not found"),
     (["--predictor", "runtime", "--artifacts", "nowhere"], 1, "nowhere/manifest.json: file: missing"),
