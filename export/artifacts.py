@@ -27,7 +27,7 @@ from sparseworld.runtime.manifest import (FAST_STAGES, FORMAT, FORMAT_VERSION, M
 from sparseworld.runtime.sessions import OrtRunner
 from sparseworld.tables import format_table
 
-from .onnx_export import DEFAULT_OPSET, EXPORTER, MIN_OPSET, export_stage
+from .onnx_export import DEFAULT_OPSET, EXPORTER, check_opset, export_stage
 from .validate import LadderReport, run_ladder, validation_sequences
 
 FAILED = "validation_failed.json"
@@ -53,10 +53,10 @@ def _stage_entry(folder: Path, file: str, stage: str, cfg: ModelConfig) -> dict:
             "nodes": len(model.graph.node), **interface(stage, cfg)}
 
 
-def _check_settings(cfg: ModelConfig, opset: int, val_scenes: int, val_frames: int, fast_topk: int | None) -> None:
+def _check_settings(cfg: ModelConfig, out: Path, opset: int, val_scenes: int, val_frames: int,
+                    fast_topk: int | None) -> None:
     """Refuse settings that would export nothing valid, before any graph is exported."""
-    if opset < MIN_OPSET:
-        raise SparseWorldError(f"opset {opset} < {MIN_OPSET}: LayerNormalization needs opset 17")
+    check_opset(opset, str(out))
     if val_scenes < 1 or val_frames < 1:
         raise SparseWorldError(f"validation needs at least 1 scene and 1 frame (--val-scenes {val_scenes}, "
                                f"--val-frames {val_frames}): a ladder over no frames validates nothing")
@@ -74,7 +74,7 @@ def export_artifacts(cfg: ModelConfig, stages: dict[str, Stage], out: Path, scen
     ``fast_topk=K`` also exports the dreamer and FMP for K agent slots (same weights) for
     the runtime's fast path (``runtime/fastpath.py``), validated at task level.
     """
-    _check_settings(cfg, opset, val_scenes, val_frames, fast_topk)
+    _check_settings(cfg, out, opset, val_scenes, val_frames, fast_topk)
     out.mkdir(parents=True, exist_ok=True)
     for stale in (out / MANIFEST, out / FAILED):
         stale.unlink(missing_ok=True)

@@ -34,10 +34,15 @@ MIN_OPSET = 17
 _FORBIDDEN_OPS = ("If", "Loop", "Scan")
 
 
+def check_opset(opset: int, where: str) -> None:
+    """Refuse an opset below ``MIN_OPSET``."""
+    if opset < MIN_OPSET:
+        raise ArtifactError(where, "opset", f"{opset} < {MIN_OPSET}: LayerNormalization needs opset 17")
+
+
 def export_stage(module: Stage, cfg: ModelConfig, path: Path, opset: int = DEFAULT_OPSET) -> onnx.ModelProto:
     """Export ``module`` to ``path`` (batch of one, static shapes), tag it, and check it."""
-    if opset < MIN_OPSET:
-        raise ArtifactError(str(path), "opset", f"{opset} < {MIN_OPSET}: LayerNormalization needs opset 17")
+    check_opset(opset, str(path))
     contract = CONTRACTS[module.name]
     inputs = example_inputs(module.name, cfg)
     with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), quiet_logs("torch.onnx", "onnxscript"):

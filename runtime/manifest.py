@@ -99,8 +99,10 @@ def check_manifest(folder: Path, data: dict) -> Manifest:
             raise ArtifactError(str(path), f"stages.{precision}", f"unknown precision (expected {PRECISIONS})")
         _check_stages(folder, path, f"stages.{precision}", table, cfg,
                       tuple(CONTRACTS) if precision == "fp32" else ())
+    if not isinstance(data.get("versions", {}), dict):
+        raise ArtifactError(str(path), "versions", "must map packages to their versions")
     fast = data.get("fast_path")
-    if fast is not None:
+    if "fast_path" in data:
         if not isinstance(fast, dict) or not isinstance(fast.get("stages", {}), dict):
             raise ArtifactError(str(path), "fast_path", "must be {topk_agents, stages: {precision: stages}}")
         fast_cfg = _fast_config(path, cfg, fast)
@@ -146,7 +148,10 @@ def _check_stages(folder: Path, path: Path, where: str, table: dict, cfg: ModelC
             raise ArtifactError(str(file), "sha256", "does not match the manifest: the file changed or is corrupt")
         expected = interface(stage, cfg)
         for side in ("inputs", "outputs"):
-            got = [{k: t.get(k) for k in ("name", "shape", "dtype")} for t in entry.get(side, [])]
+            specs = entry.get(side, [])
+            if not isinstance(specs, list) or not all(isinstance(t, dict) for t in specs):
+                raise ArtifactError(str(path), f"{where}.{stage}.{side}", "must be a list of {name, shape, dtype}")
+            got = [{k: t.get(k) for k in ("name", "shape", "dtype")} for t in specs]
             want = [{k: t[k] for k in ("name", "shape", "dtype")} for t in expected[side]]
             if got != want:
                 extra = (got[len(want):] or None, want[len(got):] or None)  # the lists differ in length

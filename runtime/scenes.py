@@ -5,14 +5,15 @@ restricted unpickler that reconstructs numpy arrays and plain builtins only. The
 then validated and normalised into a :class:`Scene` of flat float64 arrays. Converters
 differ in small ways; the accepted variations are normalised and recorded in
 ``Scene.notes`` (never silently): polylines as lists of tuples or ``[N, 2]``, sizes as
-``[T]`` or ``[T, 1]``, planar positions (z = 0), tracks without velocities (finite
-differences of the positions) or heights (1.5 m), velocities with zeros at track ends,
-headings in degrees, ego length/width swapped, and MetaDrive's catch-all types (tracks ``UNSET``, as ScenarioNet's
-Waymo converter writes them, and ``TRAFFIC_OBJECT``, read as ``OTHER``; map ``UNKNOWN``, an
-unknown road line or edge, read as a boundary as MetaDrive's ``is_road_boundary_line``
-does). Content the model has no input for (stop signs, speed bumps, driveways, traffic-light
-states) is skipped and counted in the notes too. Anything else that is malformed raises
-:class:`SceneError` naming the scene, the field and the fault.
+``[T]`` or ``[T, 1]``, planar positions (z = 0), 3-D velocities (the vertical one ignored),
+tracks without velocities (finite differences of the positions) or heights (1.5 m),
+velocities with zeros at track ends, headings in degrees, ego length/width swapped, and
+MetaDrive's catch-all types (tracks ``UNSET``, as ScenarioNet's Waymo converter writes them,
+and ``TRAFFIC_OBJECT``, read as ``OTHER``; map ``UNKNOWN``, an unknown road line or edge,
+read as a boundary as MetaDrive's ``is_road_boundary_line`` does). Content the model has no
+input for (stop signs, speed bumps, driveways, traffic-light states) is skipped and counted
+in the notes too. Anything else that is malformed raises :class:`SceneError` naming the
+scene, the field and the fault.
 """
 from __future__ import annotations
 
@@ -257,8 +258,10 @@ def parse_scene(raw: dict, file: str = "<memory>") -> Scene:
     speed = np.linalg.norm(velocity, axis=-1)
     if (speed[valid] > _MAX_SPEED).any():
         n, t = np.argwhere(valid & (speed > _MAX_SPEED))[0]
+        derived = "" if "velocity" in tracks[ids[n]]["state"] else " (finite differences of its positions: the " \
+            "track has no velocity)"
         raise ck.fail(f"tracks['{ids[n]}'].state.velocity", f"speed {speed[n, t]:.1f} m/s at step {t} "
-                      f"exceeds {_MAX_SPEED:.0f} m/s")
+                      f"exceeds {_MAX_SPEED:.0f} m/s{derived}")
     if (size[valid] <= 0).any():
         n, t = np.argwhere(valid & (size <= 0).any(-1))[0]
         raise ck.fail(f"tracks['{ids[n]}'].state.size", f"non-positive box size {size[n, t].tolist()} at step {t}")
@@ -351,7 +354,10 @@ def _parse_track(tid: str, track: Any, T: int, ck: _Checker):
         ck.count("tracks with planar positions: z = 0")
     heading = ck.per_step(st["heading"], f"{where}.state.heading", T)
     if "velocity" in st:
-        velocity = ck.per_step(st["velocity"], f"{where}.state.velocity", T, (2, 3))[:, :2]
+        velocity = ck.per_step(st["velocity"], f"{where}.state.velocity", T, (2, 3))
+        if velocity.shape[1] == 3:
+            velocity = velocity[:, :2]
+            ck.count("tracks with 3-D velocities: the vertical one ignored")
     else:
         velocity = np.full((T, 2), np.nan)  # derived from the positions (_repair_velocities)
         ck.count("tracks without state.velocity: finite differences of their positions")

@@ -89,7 +89,7 @@ def _cmd_data_sumo(args: argparse.Namespace) -> int:
             files = generate_scenes(args.out, args.scenes, args.seed, progress=bar.update,
                                     lingering=args.lingering_pedestrians)
     except ValueError as exc:  # generate_scenes checks --seed and --lingering-pedestrians
-        raise SystemExit(f"sparseworld data sumo: {exc}") from exc
+        raise SparseWorldError(str(exc)) from exc
     print(f"wrote {len(files)} scenes to {args.out}")
     return 0
 

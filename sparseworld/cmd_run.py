@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import glob
 import json
+import re
 import sys
 from collections import Counter
 from pathlib import Path
@@ -23,7 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes", type=Path, nargs="+", required=True, metavar="SRC",
                    help="folders of ScenarioNet *.pkl scenes, or single *.pkl files")
     p.add_argument("--out", type=Path, required=True,
-                   help="output folder (created; a previous run's results and pictures there are replaced)")
+                   help="output folder (created; a previous run's results.jsonl there is replaced, and the "
+                        "pictures of its scenes and of these)")
     p.add_argument("--every", type=at_least(0), default=4, help="draw every N-th frame (0: no pictures; default 4)")
     p.add_argument("--noise", choices=NOISE_CHOICES, default="camera",
                    help="perception stand-in for the runtime's inputs (default camera)")
@@ -52,6 +55,22 @@ def frame_record(frame, result) -> dict:
     }
 
 
+def _remove_pictures(out: Path, scene_ids: list[str]) -> None:
+    """Remove the pictures a run writes (``<scene>_<frame>.png``, ``<scene>.gif``) for these scenes
+    and for those of the run whose ``results.jsonl`` is in ``out``: another run's are not mixed in."""
+    done = out / "results.jsonl"
+    if done.is_file():
+        try:
+            scene_ids = [*scene_ids, *{json.loads(line)["scene"] for line in done.read_text().splitlines()}]
+        except (ValueError, KeyError, TypeError):
+            pass  # not a results file of this command: only the current scenes' pictures go
+    for sid in set(scene_ids):
+        frame = re.compile(rf"{re.escape(sid)}_\d{{3,}}\.png")
+        for f in [*out.glob(f"{glob.escape(sid)}_*.png"), out / f"{sid}.gif"]:
+            if f.is_file() and (f.suffix == ".gif" or frame.fullmatch(f.name)):
+                f.unlink()
+
+
 def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress: bool = True) -> dict:
     """Run every keyframe of every scene; returns a summary (counts, latencies, paths)."""
     from tqdm import tqdm
@@ -59,11 +78,10 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
     from sparseworld.runtime.frames import build_frame, keyframe_steps
     from sparseworld.runtime.scenes import load_scene, scene_files
 
-    output_folder(out)
-    for old in [*out.glob("*_[0-9][0-9][0-9].png"), *out.glob("*.gif")]:  # a previous run's pictures
-        old.unlink()
     files = [f for d in folders for f in scene_files(d)]
     scenes = [load_scene(f) for f in files]
+    output_folder(out)
+    _remove_pictures(out, [s.scene_id for s in scenes])
     fcfg = runtime.cfg.frame_config(ground_truth=False)
     steps = [keyframe_steps(s, fcfg) for s in scenes]
     choices, timings, gifs, pngs_all = Counter(), [], [], []

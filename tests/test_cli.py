@@ -166,10 +166,13 @@ def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_pa
     assert "39 frames of 1 scenes; ATS chose" in captured.out
     assert (out / "scene-0061.gif").read_bytes()[:3] == b"GIF" and len(list(out.glob("*.png"))) == 2
     assert "pictures: 2 PNG files in" in captured.out
-    # again into the same folder without pictures: the first run's are gone, not mixed in
+    # again into the same folder without pictures: the first run's are gone, not mixed in; others stay
+    (out / "IMG_001.png").write_bytes(b"x")
+    (out / "holiday.gif").write_bytes(b"x")
     assert main(["run", "--artifacts", str(tiny_artifacts[0]), "--scenes", str(scenes), "--out", str(out),
                  "--noise", "oracle", "--every", "0"]) == 0
-    assert not list(out.glob("*.png")) and not list(out.glob("*.gif"))
+    assert sorted(f.name for f in out.glob("*.png")) + sorted(f.name for f in out.glob("*.gif")) == \
+        ["IMG_001.png", "holiday.gif"]
     capsys.readouterr()
     # camera-like noise: what it missed and made up is counted per frame and in total
     assert main(["run", "--artifacts", str(tiny_artifacts[0]), "--scenes", str(scenes), "--out", str(out),

@@ -174,6 +174,9 @@ def test_failed_export_leaves_no_manifest(tmp_path, monkeypatch):
     ("entry", r"manifest\.json: stages\.fp32\.dreamer_step: must be an entry \(file, sha256, interface\), got str"),
     ("table", r"manifest\.json: stages\.fp32: must map stages to their entries, got list"),
     ("file_type", r"manifest\.json: stages\.fp32\.planning_refiner\.file: must be a file name, got 7"),
+    ("specs", r"manifest\.json: stages\.fp32\.dreamer_step\.outputs: must be a list of \{name, shape, dtype\}"),
+    ("versions", r"manifest\.json: versions: must map packages to their versions"),
+    ("fast_null", r"manifest\.json: fast_path: must be \{topk_agents, stages"),
 ])
 def test_broken_artifacts_are_refused_naming_file_and_field(exported, tmp_path, breakage, match):
     out, _, _ = exported
@@ -201,6 +204,12 @@ def test_broken_artifacts_are_refused_naming_file_and_field(exported, tmp_path, 
         data["stages"]["fp32"] = list(fp32)
     elif breakage == "file_type":
         fp32["planning_refiner"]["file"] = 7
+    elif breakage == "specs":
+        fp32["dreamer_step"]["outputs"] = ["next_agent_anchor"]
+    elif breakage == "versions":
+        data["versions"] = "1.0"
+    elif breakage == "fast_null":
+        data["fast_path"] = None
     (dst / MANIFEST).write_text(json.dumps(data))
     with pytest.raises(ArtifactError, match=match):
         OrtRunner(load_manifest(dst))

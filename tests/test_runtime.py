@@ -247,7 +247,7 @@ def test_runtime_matches_the_eager_pipeline(tiny_artifacts, tmp_path):
 
 def test_host_geometry_of_the_rollout_is_float64(tiny_artifacts):
     """After real frames the poses, the carried forecasts and the caches' geometry are float64
-    (the stages' tensors are float32; geometry that crosses frames must not be)."""
+    (the stages' tensors are float32; geometry carried across frames must not be)."""
     from sparseworld.runtime.runtime import Runtime
 
     p = Runtime.from_artifacts(tiny_artifacts[0], threads=1).pipeline
@@ -262,7 +262,12 @@ def test_host_geometry_of_the_rollout_is_float64(tiny_artifacts):
                 "history.pose": p.history.pose, "history.agent_anchor": p.history.agent_anchor,
                 "rollout.pose": p.rollout.pose, "rollout.agent_anchor": p.rollout.agent_anchor}
     assert {k: v.dtype for k, v in geometry.items()} == {k: np.dtype(np.float64) for k in geometry}
-    assert p.history.pose[p.history.order()[-1]] == pytest.approx(frame.ego.pose)  # the frame's pose, unrounded
+    # and float64 values: the poses and carried forecasts went through no float32 on their way (rounding
+    # to float32 changes them); the caches' anchors are the stages' float32 boxes, kept to be carried
+    rounded = [k for k, v in geometry.items() if k not in ("history.agent_anchor", "rollout.agent_anchor")
+               and np.array_equal(v, v.astype(np.float32).astype(np.float64))]
+    assert not rounded, rounded
+    assert np.array_equal(p.history.pose[p.history.order()[-1]], frame.ego.pose)  # the frame's pose as it is
 
 
 def _fast_runner(stages, k):

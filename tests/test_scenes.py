@@ -134,6 +134,23 @@ def test_tracks_without_velocity_height_or_z_get_them_derived_and_noted(raw):
     np.testing.assert_array_equal(scene.velocity[other], ref.velocity[other])
 
 
+def test_a_3d_velocity_loses_its_vertical_part_with_a_note(raw):
+    ref = parse_scene(raw)
+    st = raw["tracks"]["ego"]["state"]
+    st["velocity"] = np.concatenate([st["velocity"], np.ones((len(st["velocity"]), 1))], axis=1)
+    scene = parse_scene(raw)
+    np.testing.assert_array_equal(scene.velocity, ref.velocity)
+    assert "1 tracks with 3-D velocities: the vertical one ignored" in scene.notes
+
+
+def test_a_derived_impossible_speed_says_it_was_derived(raw):
+    st = raw["tracks"]["ego"]["state"]
+    del st["velocity"]
+    st["position"][40, 0] += 50.0  # a jump of 50 m in 0.1 s (the central difference at step 39 sees it first)
+    _fault(raw, r"tracks\['ego'\]\.state\.velocity: speed \d+\.\d m/s at step 39 exceeds 70 m/s \(finite "
+                r"differences of its positions: the track has no velocity\)")
+
+
 def test_a_velocity_of_one_component_is_refused(raw):
     raw["tracks"]["ego"]["state"]["velocity"] = raw["tracks"]["ego"]["state"]["velocity"][:, :1]
     _fault(raw, r"tracks\['ego'\]\.state\.velocity: shape \(191, 1\), expected \[191, 2 or 3\]")

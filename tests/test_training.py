@@ -302,8 +302,9 @@ def test_training_sources_name_offsets_that_are_not_integers_or_that_no_scene_ha
     assert [k.offset for k in keys] == [0, 4]
     with pytest.raises(SparseWorldError, match=r"@0,5: no scene there has keyframe offset\(s\) \[5\]"):
         parse_sources((f"{NGSIM_SCENE}@0,5",), cfg, (0,))
-    with pytest.raises(SparseWorldError, match=r"@x: the keyframe offsets after '@' must be integers"):
-        parse_sources((f"{NGSIM_SCENE}@x",), cfg, (0,))
+    for bad in ("x", "-1", ""):
+        with pytest.raises(SparseWorldError, match=rf"@{bad}: the keyframe offsets after '@' must be integers >= 0"):
+            parse_sources((f"{NGSIM_SCENE}@{bad}",), cfg, (0,))
 
 
 def test_training_state_refuses_a_model_checkpoint(cache, tmp_path):

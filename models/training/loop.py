@@ -155,11 +155,13 @@ def parse_sources(sources: tuple[str, ...], cfg: ModelConfig, oracle_offsets: tu
     for src in sources:
         path, _, offs = src.partition("@")
         try:
-            offsets = tuple(int(k) for k in offs.split(",")) if offs else (0, 1, 2, 3, 4)
+            offsets = tuple(int(k) for k in offs.split(",")) if "@" in src else (0, 1, 2, 3, 4)
         except ValueError:
-            raise SparseWorldError(f"{src}: the keyframe offsets after '@' must be integers, e.g. {path}@0,2") from None
+            offsets = (-1,)
+        if min(offsets) < 0:
+            raise SparseWorldError(f"{src}: the keyframe offsets after '@' must be integers >= 0, e.g. {path}@0,2")
         found = sequence_keys(discover([path]), DataConfig(offsets=offsets, oracle_offsets=oracle_offsets), cfg)
-        unused = sorted(set(offsets) - {k.offset for k in found}) if offs else []
+        unused = sorted(set(offsets) - {k.offset for k in found}) if "@" in src else []
         if unused:  # offsets at or beyond every scene's keyframe stride (e.g. 2 Hz sources have only offset 0)
             raise SparseWorldError(f"{src}: no scene there has keyframe offset(s) {unused} (offsets run below the "
                                    "scene's keyframe stride: 0-4 at 10 Hz, 0 at 2 Hz)")
@@ -312,7 +314,8 @@ class Objective(nn.Module):
     def baseline(self, batch, past):
         s = self.stages["baseline_head"]
         names = s.contract.output_names
-        out = s(*[{**batch, **past}[k] for k in s.contract.input_names])
+        feeds = {**batch, **past}
+        out = s(*[feeds[k] for k in s.contract.input_names])
         return dict(zip(names, out))
 
     def forward(self, batch: dict, past: dict, host: tuple):
