@@ -184,6 +184,14 @@ def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_pa
             f"{total['false_positives']} false positives") in capsys.readouterr().out
 
 
+def test_the_export_digest_covers_the_graphs_code_and_not_the_training_code():
+    from sparseworld.paths import export_source_files
+    names = {f"{p}:{f.name}" for p, f in export_source_files()}
+    assert {"sparseworld.models:stages.py", "sparseworld.models:layers.py", "sparseworld.export:onnx_export.py",
+            "sparseworld.runtime:contracts.py"} <= names
+    assert not {"sparseworld.models:loop.py", "sparseworld.models:losses.py", "sparseworld.runtime:rollout.py"} & names
+
+
 def test_the_demo_reuses_a_cached_export_only_from_the_same_code(tiny_artifacts, tmp_path):
     # same weights and package version but other model or export code (the forecast mode, say):
     # the cached graphs are stale and are exported again
