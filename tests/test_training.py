@@ -307,6 +307,17 @@ def test_training_sources_name_offsets_that_are_not_integers_or_that_no_scene_ha
             parse_sources((f"{NGSIM_SCENE}@{bad}",), cfg, (0,))
 
 
+def test_a_non_finite_gradient_stops_training_before_the_weights_change(cache, tmp_path, monkeypatch):
+    from sparseworld.runtime.errors import SparseWorldError
+    status_loss = L.status_loss
+    monkeypatch.setattr(L, "status_loss", lambda pred, target: status_loss(pred, target) * float("nan"))
+    t = Trainer(_config(cache, stages=(1,)), tmp_path / "m.safetensors", threads=1, progress=False)
+    with pytest.raises(SparseWorldError, match=r"stage 1 \(baseline\) step 1: non-finite gradient \(non-finite loss "
+                                               r"terms: plan_status, loss\); the weights were not updated"):
+        t.run()
+    assert all(torch.isfinite(p).all() for p in t.stages["baseline_head"].parameters())
+
+
 def test_training_state_refuses_a_model_checkpoint(cache, tmp_path):
     from sparseworld.runtime.errors import SparseWorldError
     t = Trainer(_config(cache, stages=(1,), steps=(1, 1, 1)), tmp_path / "m.safetensors", threads=1, progress=False)

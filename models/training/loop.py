@@ -721,6 +721,13 @@ class Trainer:
         loss.backward()
         params = [p for g in self.optim.param_groups for p in g["params"]]
         gnorm = torch.nn.utils.clip_grad_norm_(params, self.tc.clip)
+        if not torch.isfinite(gnorm):  # the same on every process (DDP averages the gradients first)
+            bad = [k for k, v in {**logs, "loss": loss}.items() if not torch.isfinite(v)]
+            raise SparseWorldError(
+                f"stage {stage} ({STAGE_NAMES[stage]}) step {self.step + 1}: non-finite gradient "
+                f"(non-finite loss terms: {', '.join(bad) or 'none'}); the weights were not updated. Lower this "
+                f"stage's --lr (now {self.tc.lr[stage - 1]:g}), or resume from the last training state "
+                f"({self.state_path}, saved every --save-every steps)")
         self.optim.step()
         out = {k: float(v.detach()) for k, v in logs.items()}
         out["loss"] = float(loss.detach())
