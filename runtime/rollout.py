@@ -79,13 +79,17 @@ def next_ego_status(action: np.ndarray, motion: np.ndarray, status: np.ndarray, 
     return np.array([*v_next, *((v_next - v_now) / dt), motion[2] / dt], dtype=np.float32)
 
 
+def with_features(state: dict, outputs: dict) -> dict:
+    """``state`` with the agent, map and ego features a planner stage returned (its
+    ``planner_*_feature`` outputs as the next stage's ``*_feature`` inputs)."""
+    return {**state, **{f"{k}_feature": outputs[f"planner_{k}_feature"] for k in ("agent", "map", "ego")}}
+
+
 def start_state(current: dict, base: dict) -> dict:
     """The instances a rollout starts from: the current frame's boxes, scores and masks with
     the baseline head's features (numpy arrays or torch tensors alike)."""
-    state = {k: current[k] for k in ("agent_anchor", "agent_score", "agent_mask", "map_anchor", "map_score",
-                                      "map_mask")}
-    return {**state, "agent_feature": base["planner_agent_feature"], "map_feature": base["planner_map_feature"],
-            "ego_feature": base["planner_ego_feature"]}
+    return with_features({k: current[k] for k in ("agent_anchor", "agent_score", "agent_mask", "map_anchor",
+                                                  "map_score", "map_mask")}, base)
 
 
 def next_state(state: dict, dream: dict) -> dict:
@@ -204,8 +208,7 @@ class Pipeline:
             past = self.rollout.feeds(step_pose, step_time)
             fmp = self._run("future_planner", {**state, "ego_status": status, "command": current["command"],
                                                **past}, timings)
-            state.update(agent_feature=fmp["planner_agent_feature"], map_feature=fmp["planner_map_feature"],
-                         ego_feature=fmp["planner_ego_feature"])
+            state = with_features(state, fmp)
             step_tokens = context["future_feature"][0, j]  # this step's tokens, every slot
             step_features = _write_tokens(fmp, step_tokens if fast is None else self._step_features)
             action = fmp["action"]
@@ -229,8 +232,7 @@ class Pipeline:
         context["future_mask"][0] = token_mask
         context["future_agent_anchor"][0] = fut_anchor
         context["future_pose"][0] = future_pose
-        cur_state = {**current, "agent_feature": base["planner_agent_feature"],
-                     "map_feature": base["planner_map_feature"], "ego_feature": base["planner_ego_feature"]}
+        cur_state = with_features(current, base)
         refined_motion = self._run("motion_refiner", {**cur_state, **context}, timings)
         refined_plan = self._run("planning_refiner", {**cur_state, **context}, timings)
         return RolloutResult(base=base, future=future, future_pose=future_pose, forecast_agent_anchor=fut_anchor,

@@ -58,7 +58,8 @@ from sparseworld.runtime.contracts import EGO_STATUS_FIELDS, PLAN_STATUS_FIELDS
 from sparseworld.runtime.errors import SparseWorldError
 from sparseworld.runtime.geometry import compose_pose, relative_pose
 from sparseworld.runtime.imq import InstanceMemoryQueue, RolloutCache
-from sparseworld.runtime.rollout import MAX_FRAME_GAP, ego_motion, next_ego_status, next_state, start_state
+from sparseworld.runtime.rollout import (MAX_FRAME_GAP, ego_motion, next_ego_status, next_state, start_state,
+                                        with_features)
 
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..layers import FFN, AttentionBlock, zero_init
@@ -373,8 +374,7 @@ def rollout(stages, cfg: ModelConfig, batch: dict, base: dict, streams: Streams,
         plan = dict(zip(fmp.contract.output_names, fmp(*[feeds[k] for k in fmp.contract.input_names])))
         # the FMP's auxiliary motion head (training only) on the agent features it returned
         plan["motion"], plan["motion_score"] = fmp.motion(plan["planner_agent_feature"], state["agent_anchor"])
-        state.update(agent_feature=plan["planner_agent_feature"], map_feature=plan["planner_map_feature"],
-                     ego_feature=plan["planner_ego_feature"])
+        state = with_features(state, plan)
         tokens = _tokens(plan["planner_agent_feature"], plan["planner_map_feature"], plan["planner_ego_feature"])
         step_features = tokens.detach().numpy()
         action = plan["action"]
@@ -438,8 +438,7 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
                    logs: dict) -> torch.Tensor:
     w = tc.weights
     mr, pr = stages["motion_refiner"], stages["planning_refiner"]
-    cur = {**{k: batch[k] for k in INPUT_FIELDS}, "agent_feature": base["planner_agent_feature"],
-           "map_feature": base["planner_map_feature"], "ego_feature": base["planner_ego_feature"]}
+    cur = with_features({k: batch[k] for k in INPUT_FIELDS}, base)
     feeds = {**cur, **ctx}
     # the learned modes alone: winner-take-all with the forecast mode among them did worse (run14)
     motion = dict(zip(mr.contract.output_names, mr(*[feeds[k] for k in mr.contract.input_names], learned_only=True)))
