@@ -45,6 +45,7 @@ class Manifest:
     folder: Path
     data: dict
     config: ModelConfig
+    fast_config: ModelConfig | None = None  # the config of the fast path's K-slot graphs, if exported
 
     def stage_file(self, stage: str, precision: str = "fp32", fast: bool = False) -> Path:
         table = self.data["fast_path"]["stages"] if fast else self.data["stages"]
@@ -53,12 +54,6 @@ class Manifest:
     @property
     def precisions(self) -> tuple[str, ...]:
         return tuple(self.data["stages"])
-
-    @property
-    def fast_config(self) -> ModelConfig | None:
-        """The config of the fast path's K-slot graphs, if the export has them."""
-        fast = self.data.get("fast_path")
-        return replace(self.config, num_agents=fast["topk_agents"]) if fast else None
 
     def fast_precisions(self) -> tuple[str, ...]:
         return tuple(self.data.get("fast_path", {}).get("stages", {}))
@@ -101,7 +96,7 @@ def check_manifest(folder: Path, data: dict) -> Manifest:
                       tuple(CONTRACTS) if precision == "fp32" else ())
     if not isinstance(data.get("versions", {}), dict):
         raise ArtifactError(str(path), "versions", "must map packages to their versions")
-    fast = data.get("fast_path")
+    fast, fast_cfg = data.get("fast_path"), None
     if "fast_path" in data:
         if not isinstance(fast, dict) or not isinstance(fast.get("stages", {}), dict):
             raise ArtifactError(str(path), "fast_path", "must be {topk_agents, stages: {precision: stages}}")
@@ -110,7 +105,7 @@ def check_manifest(folder: Path, data: dict) -> Manifest:
             if precision not in PRECISIONS:
                 raise ArtifactError(str(path), f"fast_path.stages.{precision}", "unknown precision")
             _check_stages(folder, path, f"fast_path.stages.{precision}", table, fast_cfg, FAST_STAGES)
-    return Manifest(folder, data, cfg)
+    return Manifest(folder, data, cfg, fast_cfg)
 
 
 def _fast_config(path: Path, cfg: ModelConfig, fast: dict) -> ModelConfig:

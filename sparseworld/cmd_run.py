@@ -55,9 +55,17 @@ def frame_record(frame, result) -> dict:
     }
 
 
+def _frame_png(out: Path, scene_id: str, frame: int) -> Path:
+    return out / f"{scene_id}_{frame:03d}.png"
+
+
+def _scene_gif(out: Path, scene_id: str) -> Path:
+    return out / f"{scene_id}.gif"
+
+
 def _remove_pictures(out: Path, scene_ids: list[str]) -> None:
-    """Remove the pictures a run writes (``<scene>_<frame>.png``, ``<scene>.gif``) for these scenes
-    and for those of the run whose ``results.jsonl`` is in ``out``: another run's are not mixed in."""
+    """Remove the pictures a run writes (``_frame_png``, ``_scene_gif``) for these scenes and for
+    those of the run whose ``results.jsonl`` is in ``out``: another run's are not mixed in."""
     done = out / "results.jsonl"
     if done.is_file():
         try:
@@ -65,8 +73,8 @@ def _remove_pictures(out: Path, scene_ids: list[str]) -> None:
         except (ValueError, KeyError, TypeError):
             pass  # not a results file of this command: only the current scenes' pictures go
     for sid in set(scene_ids):
-        frame = re.compile(rf"{re.escape(sid)}_\d{{3,}}\.png")
-        for f in [*out.glob(f"{glob.escape(sid)}_*.png"), out / f"{sid}.gif"]:
+        frame = re.compile(rf"{re.escape(sid)}_\d{{3,}}\.png")  # _frame_png's names
+        for f in [*out.glob(f"{glob.escape(sid)}_*.png"), _scene_gif(out, sid)]:
             if f.is_file() and (f.suffix == ".gif" or frame.fullmatch(f.name)):
                 f.unlink()
 
@@ -106,11 +114,11 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
                 timings.append(result.timings_ms)
                 if every and j % every == 0:
                     from sparseworld.bev import draw_step
-                    pngs.append(draw_step(frame, result, out / f"{scene.scene_id}_{j:03d}.png"))
+                    pngs.append(draw_step(frame, result, _frame_png(out, scene.scene_id, j)))
                 bar.update()
             if len(pngs) > 1:
                 from sparseworld.bev import write_gif
-                gifs.append(write_gif(pngs, out / f"{scene.scene_id}.gif"))
+                gifs.append(write_gif(pngs, _scene_gif(out, scene.scene_id)))
             pngs_all += pngs
     keys = list(timings[0]) if timings else []
     latency = {k: float(np.median([t[k] for t in timings])) for k in keys}
