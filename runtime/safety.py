@@ -30,17 +30,22 @@ _PRISM_HEIGHT = 100.0
 
 
 def trajectory_headings(traj: np.ndarray, start: np.ndarray | None = None,
-                        start_yaw: np.ndarray | float = 0.0) -> np.ndarray:
+                        start_yaw: np.ndarray | float = 0.0, min_step: float = MIN_HEADING_STEP,
+                        valid: np.ndarray | None = None) -> np.ndarray:
     """Heading at each waypoint of ``traj [..., P, 2]``: the direction from the previous waypoint
-    (``start``, default the origin, before the first); a step shorter than MIN_HEADING_STEP keeps
-    the previous heading (``start_yaw`` before the first move)."""
+    (``start``, default the origin, before the first); a step shorter than ``min_step`` keeps
+    the previous heading (``start_yaw`` before the first move). ``valid [..., P]``: waypoints
+    that exist; a step to or from one that does not keeps the previous heading too."""
     traj = np.asarray(traj, dtype=np.float64)
     steps = traj.copy()
     steps[..., 1:, :] -= traj[..., :-1, :]
     if start is not None:
         steps[..., 0, :] -= start
     sx, sy = steps[..., 0], steps[..., 1]
-    moving = sx * sx + sy * sy >= MIN_HEADING_STEP ** 2
+    moving = sx * sx + sy * sy >= min_step ** 2
+    if valid is not None:
+        moving &= valid
+        moving[..., 1:] &= valid[..., :-1]
     raw = np.arctan2(sy, sx)
     last = np.where(moving, np.arange(traj.shape[-2]), -1)  # the last moving step so far
     np.maximum.accumulate(last, axis=-1, out=last)

@@ -76,3 +76,19 @@ def test_wrap_angle(a):
     w = wrap_angle(a)
     assert -np.pi <= w < np.pi
     assert np.cos(w) == pytest.approx(np.cos(a)) and np.sin(w) == pytest.approx(np.sin(a))
+
+
+def test_headings_hold_across_short_steps_and_missing_waypoints():
+    from sparseworld.runtime.safety import trajectory_headings
+
+    # from (0, 0): east, east, a missing waypoint (its far-off position must not count), east
+    # again from the missing one (no step: kept), then north
+    traj = np.array([[[1.0, 0.0], [2.0, 0.0], [50.0, 50.0], [2.0, 1.0], [2.0, 2.0]]])
+    valid = np.array([[True, True, False, True, True]])
+    got = trajectory_headings(traj, np.zeros((1, 2)), np.array([0.3]), valid=valid)
+    np.testing.assert_allclose(got, [[0.0, 0.0, 0.0, 0.0, np.pi / 2]], atol=1e-12)
+    # every step shorter than min_step: the start heading throughout
+    np.testing.assert_allclose(trajectory_headings(traj, np.zeros((1, 2)), np.array([0.3]), 1.5, valid),
+                               np.full((1, 5), 0.3))
+    # without the mask the missing waypoint's position turns the heading
+    assert not np.allclose(trajectory_headings(traj, np.zeros((1, 2)), np.array([0.3]))[0, 2:4], 0.0)

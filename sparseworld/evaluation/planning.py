@@ -37,6 +37,7 @@ import numpy as np
 
 from sparseworld.runtime.frames import GroundTruth
 from sparseworld.runtime.predictions import PLAN_CANDIDATES, EgoPlan, decode_boxes
+from sparseworld.runtime.safety import trajectory_headings
 from sparseworld.runtime.spec import AGENT_CLASSES, KEYFRAME_DT, PLAN_STEPS
 
 from .bootstrap import paired_interval
@@ -68,13 +69,7 @@ def obstacles(gt: GroundTruth, steps: int = PLAN_STEPS) -> Obstacles:
     m = np.flatnonzero(a.mask)
     box = decode_boxes(a.anchors[m])
     fut, fmask = gt.agent_future[m, :steps].astype(np.float64), gt.agent_future_mask[m, :steps]
-    prev = np.concatenate([box.center[:, None], fut[:, :-1]], axis=1)  # [N, T, 2]
-    prev_ok = np.concatenate([np.ones((len(m), 1), bool), fmask[:, :-1]], axis=1)
-    move = fut - prev
-    moving = fmask & prev_ok & (np.linalg.norm(move, axis=-1) > HEADING_MIN_STEP)
-    heading = np.arctan2(move[..., 1], move[..., 0])
-    last = np.maximum.accumulate(np.where(moving, np.arange(steps), -1), axis=1)  # last moving step so far
-    yaw = np.where(last >= 0, np.take_along_axis(heading, np.maximum(last, 0), axis=1), box.yaw[:, None])
+    yaw = trajectory_headings(fut, box.center, box.yaw, HEADING_MIN_STEP, fmask)
     return Obstacles(center=fut.transpose(1, 0, 2), yaw=yaw.T, size=box.size[:, :2], valid=fmask.T, cls=a.cls[m])
 
 
