@@ -83,12 +83,13 @@ def compare_step(ref: StepResult, got: StepResult, frame: Frame, step: int) -> P
 
 
 def run_parity(reference: Runtime, candidate: Runtime, folders: list[Path], noise: NoiseConfig = NoiseConfig(),
-               progress: bool = True) -> ParityReport:
-    """Every keyframe of every scene of ``folders`` through both runtimes (reset per scene)."""
+               progress: bool = True, frames: int | None = None) -> ParityReport:
+    """Every keyframe (``frames``: the first ones) of every scene of ``folders`` through both
+    runtimes (reset per scene)."""
     cfg = reference.cfg
     fcfg = cfg.frame_config(ground_truth=False)
     scenes = [load_scene(f) for d in folders for f in scene_files(d)]
-    steps = [keyframe_steps(s) for s in scenes]
+    steps = [keyframe_steps(s, fcfg)[:frames] for s in scenes]
     report = ParityReport()
     with tqdm(total=sum(map(len, steps)), desc="parity", unit="frame", disable=not progress, file=sys.stderr) as bar:
         for scene, scene_steps in zip(scenes, steps):

@@ -20,6 +20,12 @@ def at_least(low: int) -> Callable[[str], int]:
     return parse
 
 
+def add_frames_option(p: argparse.ArgumentParser) -> None:
+    """``--frames N``: only the first N keyframes of each scene (a quick look; default: all)."""
+    p.add_argument("--frames", type=at_least(1), default=None, metavar="N",
+                   help="only the first N keyframes of each scene (default: all)")
+
+
 NOISE_CHOICES = ("oracle", "camera")
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sparseworld.cliargs import NOISE_CHOICES, noise_config, warn_if_stale
+from sparseworld.cliargs import NOISE_CHOICES, add_frames_option, noise_config, warn_if_stale
 from sparseworld.paths import shipped_checkpoint, shipped_scenes
 from sparseworld.runtime.errors import ArtifactError
 
@@ -31,6 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", choices=NOISE_CHOICES, default="camera",
                    help="perception stand-in on the inputs (default camera)")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    add_frames_option(p)
     p.set_defaults(func=run)
 
 
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         raise ArtifactError(str(args.artifacts / "manifest.json"), "weights.sha256",
                             f"the artifacts were not exported from {ckpt}; pass --checkpoint with their checkpoint")
     noise = noise_config(args.noise)
-    report = run_parity(eager_runtime(ckpt), candidate, args.scenes or default_scenes(), noise)
+    report = run_parity(eager_runtime(ckpt), candidate, args.scenes or default_scenes(), noise, frames=args.frames)
     setup = {"reference": f"PyTorch eager, {ckpt}", "candidate": f"onnxruntime, {args.artifacts}",
              "noise": args.noise}
     paths = write_parity(report, args.out, setup)

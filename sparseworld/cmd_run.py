@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sparseworld.cliargs import NOISE_CHOICES, at_least, noise_config, output_folder, warn_if_stale
+from sparseworld.cliargs import NOISE_CHOICES, add_frames_option, at_least, noise_config, output_folder, warn_if_stale
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -34,6 +34,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=at_least(1), default=None,
                    help="onnxruntime intra-op threads (default: all cores)")
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32", help="graphs to run (default fp32)")
+    add_frames_option(p)
     p.set_defaults(func=run)
 
 
@@ -79,8 +80,10 @@ def _remove_pictures(out: Path, scene_ids: list[str]) -> None:
                 f.unlink()
 
 
-def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress: bool = True) -> dict:
-    """Run every keyframe of every scene; returns a summary (counts, latencies, paths)."""
+def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress: bool = True,
+           frames: int | None = None) -> dict:
+    """Run every keyframe (``frames``: the first ones) of every scene; returns a summary (counts,
+    latencies, paths)."""
     from tqdm import tqdm
 
     from sparseworld.runtime.frames import build_frame, keyframe_steps
@@ -91,7 +94,7 @@ def stream(runtime, folders: list[Path], out: Path, every: int, noise, progress:
     output_folder(out)
     _remove_pictures(out, [s.scene_id for s in scenes])
     fcfg = runtime.cfg.frame_config(ground_truth=False)
-    steps = [keyframe_steps(s, fcfg) for s in scenes]
+    steps = [keyframe_steps(s, fcfg)[:frames] for s in scenes]
     choices, timings, gifs, pngs_all = Counter(), [], [], []
     avoided = all_collide = 0
     dropped = Counter()  # instances in range beyond the model's slots (the lowest scores are cut)
@@ -157,5 +160,5 @@ def run(args: argparse.Namespace) -> int:
     runtime = Runtime.from_artifacts(args.artifacts, threads=args.threads, precision=args.precision)
     warn_if_stale(runtime.manifest)
     noise = noise_config(args.noise, args.seed)
-    print_summary(stream(runtime, args.scenes, args.out, args.every, noise))
+    print_summary(stream(runtime, args.scenes, args.out, args.every, noise, frames=args.frames))
     return 0

@@ -84,6 +84,7 @@ def test_data_check_points_at_subfolders_that_hold_the_scenes(tmp_path, capsys):
      "argument --every: must be at least 0, got -1"),
     (["run", "--artifacts", "a", "--scenes", "s", "--out", "o", "--threads", "0"],
      "argument --threads: must be at least 1, got 0"),
+    (["parity", "--artifacts", "a", "--out", "o", "--frames", "0"], "argument --frames: must be at least 1, got 0"),
     (["bench", "--artifacts", "a", "--out", "o", "--memory-runs", "0"], "argument --memory-runs: must be at least 1"),
     (["data", "sumo", "--out", "o", "--scenes", "0"], "argument --scenes: must be at least 1, got 0"),
     (["export", "--out", "x", "--val-frames", "two"], "argument --val-frames: not an integer: 'two'"),
@@ -182,6 +183,13 @@ def test_run_streams_a_scene_and_reports_what_did_not_fit(tiny_artifacts, tmp_pa
     assert total["missed_agents"] > 0 and total["false_positives"] > 0
     assert (f"perception stand-in: {total['missed_agents']} agents and {total['missed_map']} map elements missed, "
             f"{total['false_positives']} false positives") in capsys.readouterr().out
+    # --frames: the first keyframes only, the same results as the full run's first lines
+    assert main(["run", "--artifacts", str(tiny_artifacts[0]), "--scenes", str(scenes), "--out", str(out),
+                 "--every", "0", "--frames", "3"]) == 0
+    first = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in first] == [x["step"] for x in lines[:3]]
+    assert [x["plan"] for x in first] == [x["plan"] for x in lines[:3]]
+    assert "3 frames of 1 scenes" in capsys.readouterr().out
 
 
 def test_the_export_digest_covers_the_graphs_code_and_not_the_training_code():

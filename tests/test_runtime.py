@@ -220,6 +220,7 @@ def test_first_frame_gap_reset_and_time_going_backwards(tiny_artifacts):
 
 
 def test_runtime_matches_the_eager_pipeline(tiny_artifacts, tmp_path):
+    import itertools
     import json
     import shutil
 
@@ -243,6 +244,10 @@ def test_runtime_matches_the_eager_pipeline(tiny_artifacts, tmp_path):
                                                                      "noise": "camera"})
     assert json.loads(json_path.read_text())["summary"]["frames"] == s["frames"]
     assert "Same ATS selection on" in md_path.read_text()
+    short = run_parity(Runtime(CFG, TorchRunner(stages)), Runtime.from_artifacts(folder), [scenes],
+                       NoiseConfig.camera_like(), progress=False, frames=2)
+    first_two = [r for _, g in itertools.groupby(report.records, key=lambda r: r.scene) for r in list(g)[:2]]
+    assert len(first_two) == 4 and short.records == first_two  # each scene's first two frames, as in the full run
 
 
 def test_host_geometry_of_the_rollout_is_float64(tiny_artifacts):
