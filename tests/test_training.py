@@ -227,10 +227,28 @@ def test_resume_continues_exactly_and_a_seed_is_deterministic(cache, tmp_path):
     diff = [k for k in wa if not torch.equal(wa[k], wc[k])]
     assert not diff, f"resumed run differs in {diff[:5]}"
     # another seed gives other weights
-    other = Trainer(_config(cache, seed=1, stages=(1,)), tmp_path / "d.safetensors", threads=1, progress=False)
+    other = Trainer(_config(cache, seed=(1, 1, 1), stages=(1,)), tmp_path / "d.safetensors", threads=1, progress=False)
     other.run()
     wd = _weights(tmp_path / "d.safetensors")
     assert not torch.equal(wa["baseline_head.plan.reg.0.weight"], wd["baseline_head.plan.reg.0.weight"])
+
+
+def test_stages_trained_one_run_each_give_the_run_of_all_three_and_seeds_are_per_stage(cache, tmp_path):
+    # the shipped checkpoint was trained so (checkpoints/README.md): each stage's run starts from
+    # the file of the one before, with that stage's data-order seed
+    Trainer(_config(cache, seed=(0, 0, 1)), tmp_path / "all.safetensors", threads=1, progress=False).run()
+    init = None
+    for stage in (1, 2, 3):
+        part = tmp_path / f"stage{stage}.safetensors"
+        Trainer(_config(cache, stages=(stage,), seed=(0, 0, 1)), part, init=init, threads=1, progress=False).run()
+        init = part
+    whole, parts = _weights(tmp_path / "all.safetensors"), _weights(init)
+    assert [k for k in whole if not torch.equal(whole[k], parts[k])] == []
+    # another order for stage 3 alone: stages 1 and 2 as before, the refiners not
+    Trainer(_config(cache, seed=(0, 0, 2)), tmp_path / "s2.safetensors", threads=1, progress=False).run()
+    other = _weights(tmp_path / "s2.safetensors")
+    moved = {k.split(".")[0] for k in whole if not torch.equal(whole[k], other[k])}
+    assert moved == {"motion_refiner", "planning_refiner"}
 
 
 def test_frozen_parameters_keep_the_values_their_stage_starts_them_with(cache, tmp_path):

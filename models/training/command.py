@@ -82,10 +82,11 @@ errors, and on scenes it trained on those are smaller than on new ones. Default 
 (model selection: each stage keeps its weights with the lowest validation loss, never
 trained on): the NGSIM val split.
 
-retrain the shipped model (about an hour on 2 CPU cores):
+retrain the shipped model's recipe (70-100 minutes on 2 CPU cores; the shipped file's
+stages 1 and 2 bit for bit at --threads 2, its stage 3 ran at 1 thread: checkpoints/README.md):
   {SUMO_COMMAND}
   {SUMO_REFINERS_COMMAND}
-  sparseworld train --config small --out checkpoints/small.safetensors
+  sparseworld train --config small --out checkpoints/small.safetensors --threads 2
 """
 
 
@@ -146,7 +147,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="continue an interrupted run exactly from its training state")
     o.add_argument("--init", type=Path, default=None, metavar="CKPT",
                    help="start from a checkpoint's weights (e.g. --init small.safetensors --stages 3)")
-    o.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the data order (default 0)")
+    o.add_argument("--seed", nargs="+", type=int, default=list(schedule.SEEDS), metavar="S",
+                   help="seed of the data order: one value, or one per stage; stage 1's also seeds the initial "
+                        f"weights and the mode anchors (default {_listed(schedule.SEEDS)})")
     o.add_argument("--threads", type=int, default=None,
                    help="torch threads per process (default: all cores divided by the processes)")
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -207,7 +210,8 @@ def run(args: argparse.Namespace) -> int:
         tc = TrainConfig(config=args.config, data=tuple(data), refiner_data=tuple(refiner_data), val=tuple(val),
                          stages=tuple(args.stages), steps=tuple(args.steps), batch=_per_stage(args.batch, "--batch"),
                          lr=_per_stage(args.lr, "--lr"), weight_decay=args.weight_decay, warmup=args.warmup,
-                         clip=args.clip, seed=args.seed, oracle_offsets=tuple(args.oracle_offsets), theta=args.theta,
+                         clip=args.clip, seed=_per_stage(args.seed, "--seed"),
+                         oracle_offsets=tuple(args.oracle_offsets), theta=args.theta,
                          val_every=args.val_every, log_every=args.log_every, save_every=args.save_every,
                          cache=str(args.cache), weights=_loss_weights(args.loss_weight), freeze=tuple(args.freeze))
         trainer = Trainer(tc, out, state_path=args.state, init=args.init, threads=threads,

@@ -25,8 +25,8 @@ head's features (detached) are pushed after every step. The first keyframes of a
 see an empty or short cache, later ones a full one, as at inference; a finished stream
 takes the next sequence of a seeded shuffle and resets its cache.
 
-**Determinism and resume.** Initial weights come from the seed, the sequence order from
-(seed, rank, epoch); there is no other randomness. The training state (weights,
+**Determinism and resume.** Initial weights come from stage 1's seed, each stage's sequence
+order from (its seed, rank, epoch); there is no other randomness. The training state (weights,
 optimizer moments, every stream's position and memory queue, the loss history) is saved
 as safetensors (tensors plus JSON metadata; loads without running code) and resuming
 from it continues exactly where it stopped.
@@ -93,7 +93,7 @@ class TrainConfig:
     weight_decay: float = schedule.WEIGHT_DECAY
     warmup: int = schedule.WARMUP
     clip: float = schedule.CLIP
-    seed: int = 0
+    seed: tuple[int, int, int] = schedule.SEEDS  # data order per stage; stage 1's also the initial weights
     oracle_offsets: tuple[int, ...] = schedule.ORACLE_OFFSETS
     theta: float = DEFAULT_THETA
     val_every: int = schedule.VAL_EVERY  # steps between validations (0: only at the end of each stage)
@@ -114,6 +114,7 @@ class TrainConfig:
             d[k] = tuple(d[k])
         d["refiner_data"] = tuple(d.get("refiner_data", ()))  # absent in records before it existed
         d["freeze"] = tuple(d.get("freeze", ()))  # absent in records before it existed
+        d["seed"] = tuple(d["seed"]) if isinstance(d["seed"], list) else (d["seed"],) * 3  # one seed before
         return cls(**d)
 
 
@@ -562,7 +563,7 @@ class Trainer:
                           f"'{cfg.name}' in {', '.join(changed)}", file=sys.stderr)
                 self.cfg = cfg
         else:
-            self.stages = build_stages(self.cfg, seed=tc.seed)
+            self.stages = build_stages(self.cfg, seed=tc.seed[0])
         names = [f"{n}.{k}" for n, s in self.stages.items() for k, _ in s.named_parameters()]
         unknown = [f for f in tc.freeze if not any(n.startswith(f) for n in names)]
         if unknown:
@@ -611,7 +612,7 @@ class Trainer:
         if self.d.world > 1:
             self.model = nn.parallel.DistributedDataParallel(self.objective, find_unused_parameters=True)
         keys = self.refiner_keys if stage == 3 else self.keys
-        self.streams = Streams(self.store, keys, self.cfg, self.tc.batch[i], self.tc.seed * 1000 + stage, self.d)
+        self.streams = Streams(self.store, keys, self.cfg, self.tc.batch[i], self.tc.seed[i] * 1000 + stage, self.d)
         self.best = None
 
     def fit_anchors(self) -> None:
@@ -621,7 +622,7 @@ class Trainer:
             records = [record_at(seq, i) for k in tqdm(keys, desc="anchors", unit="seq", disable=not self.progress,
                                                        file=sys.stderr)
                        for seq in [self.store.get(k)] for i in range(length(seq))]
-            motion, plan, counts = fit_anchors(records, self.cfg, self.tc.seed)
+            motion, plan, counts = fit_anchors(records, self.cfg, self.tc.seed[0])
             self.info_extra["anchors"] = counts
         else:
             motion = torch.zeros(self.cfg.motion_modes, self.cfg.motion_steps, 2)
