@@ -44,6 +44,7 @@ def trajectory_headings(traj: np.ndarray, start: np.ndarray | None = None,
     sx, sy = steps[..., 0], steps[..., 1]
     moving = sx * sx + sy * sy >= min_step ** 2
     if valid is not None:
+        valid = np.asarray(valid, dtype=bool)
         moving &= valid
         moving[..., 1:] &= valid[..., :-1]
     raw = np.arctan2(sy, sx)

@@ -2,6 +2,7 @@
 (the loss goes down, resume continues exactly, a seed is deterministic, DDP with 2 processes)."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -249,6 +250,10 @@ def test_stages_trained_one_run_each_give_the_run_of_all_three_and_seeds_are_per
     other = _weights(tmp_path / "s2.safetensors")
     moved = {k.split(".")[0] for k in whole if not torch.equal(whole[k], other[k])}
     assert moved == {"motion_refiner", "planning_refiner"}
+    # a training state written when one seed served every stage resumes with it for each
+    old = json.loads(_config(cache).to_json())
+    old["seed"] = 3
+    assert TrainConfig.from_json(json.dumps(old)).seed == (3, 3, 3)
 
 
 def test_frozen_parameters_keep_the_values_their_stage_starts_them_with(cache, tmp_path):
