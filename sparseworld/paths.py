@@ -31,15 +31,18 @@ def cache_dir() -> Path:
     return Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sparseworld"
 
 
+def _package_root(package: str) -> Path:
+    """The folder of ``package``, found without importing it."""
+    return Path(importlib.util.find_spec(package).submodule_search_locations[0])
+
+
 def export_source_files() -> list[tuple[str, Path]]:
     """(package, file) of the code an export is made from: every module of ``sparseworld.models``
     but its training code, of ``sparseworld.export``, and the runtime's contracts, config and
     spec (found without importing them)."""
-    roots = {p: Path(importlib.util.find_spec(p).submodule_search_locations[0])
-             for p in ("sparseworld.models", "sparseworld.export", "sparseworld.runtime")}
-    files = [(p, f) for p in ("sparseworld.models", "sparseworld.export") for f in sorted(roots[p].rglob("*.py"))
-             if "training" not in f.relative_to(roots[p]).parts]
-    return files + [("sparseworld.runtime", roots["sparseworld.runtime"] / n)
+    files = [(p, f) for p in ("sparseworld.models", "sparseworld.export")
+             for f in sorted(_package_root(p).rglob("*.py")) if "training" not in f.relative_to(_package_root(p)).parts]
+    return files + [("sparseworld.runtime", _package_root("sparseworld.runtime") / n)
                     for n in ("contracts.py", "config.py", "spec.py")]
 
 
@@ -48,7 +51,6 @@ def export_source_digest() -> str:
     under the same package version, is stale."""
     h = hashlib.sha256()
     for package, f in export_source_files():
-        root = Path(importlib.util.find_spec(package).submodule_search_locations[0])
-        h.update(f"{package}/{f.relative_to(root).as_posix()}\n".encode())
+        h.update(f"{package}/{f.relative_to(_package_root(package)).as_posix()}\n".encode())
         h.update(f.read_bytes())
     return h.hexdigest()
