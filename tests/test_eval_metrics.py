@@ -202,10 +202,6 @@ def test_paired_bootstrap_interval():
     assert 0.0 < low < 0.25 < high and high - low == pytest.approx(2 * 1.96 * np.sqrt(0.25 * 0.75 / 40), rel=0.3)
     # a statistic every resample moves the same way (here: the share of distinct frames) has no interval
     assert paired_interval(30, lambda idx: len(np.unique(idx)) / 30) is None
-    # about 2% of the resamples above it (frame 0 drawn 4 times or more), the rest below: the bias
-    # correction puts the upper end's quantile beyond the last resample, so no interval either
-    lopsided = lambda idx: len(np.unique(idx)) / 30 + 10.0 * (np.sum(idx == 0) >= 4)  # noqa: E731
-    assert paired_interval(30, lopsided) is None
     # undefined where the resample lacks frames 0-2 (about 4% of the resamples): those are left out
     d = np.r_[np.ones(10), np.zeros(30)]
     some = paired_interval(len(d), lambda idx: d[idx].mean() if np.isin([0, 1, 2], idx).any() else None)

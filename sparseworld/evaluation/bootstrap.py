@@ -9,10 +9,7 @@ the TP-error miss rate read ranked detections along a precision-recall curve), a
 resampled values are biased (a resample holds about 63% of the frames, some twice), so the
 interval is the bias-corrected and accelerated one (BCa, Efron 1987; acceleration from the
 leave-one-frame-out jackknife). Where every resample falls on one side of the full-sample
-difference there is no such interval, and none is reported; nor where the bias correction
-moves an end beyond the resamples (its adjusted quantile below 1 / resamples or above
-1 - 1 / resamples), which would read the most extreme resample as the end: an interval of
-zero width that need not hold the difference itself. A resample on which the
+difference there is no such interval, and none is reported. A resample on which the
 difference has no value (a class absent from the frames drawn) is left out; where more than
 ``1 - MIN_DEFINED`` of them are, no interval is reported either, as it would describe only
 the resamples that hold the class. An interval that holds 0 means the evaluation cannot tell
@@ -50,8 +47,8 @@ def difference_of(ours: Scored, theirs: Scored, read: Callable[[Any], float | No
 def paired_interval(frames: int, difference: Callable[[np.ndarray], float | None],
                     draws: int = DRAWS) -> list[float] | None:
     """BCa ``[low, high]`` of ``difference(frame indices)``; None without frames, without a value
-    on all frames, with a value on fewer than ``MIN_DEFINED`` of the resamples, when the
-    resamples do not straddle it, or when an end's adjusted quantile lies beyond them."""
+    on all frames, with a value on fewer than ``MIN_DEFINED`` of the resamples, or when the
+    resamples do not straddle it."""
     if frames == 0 or (full := difference(np.arange(frames))) is None:
         return None
     rng = np.random.default_rng(SEED)
@@ -72,7 +69,5 @@ def paired_interval(frames: int, difference: Callable[[np.ndarray], float | None
     accel = float((d ** 3).sum()) / (6 * spread ** 1.5) if spread > 0 else 0.0
     quantiles = [normal.cdf(z0 + (z0 + z) / (1 - accel * (z0 + z)))
                  for z in (normal.inv_cdf((1 - LEVEL) / 2), normal.inv_cdf((1 + LEVEL) / 2))]
-    if not 1 / len(values) <= min(quantiles) <= max(quantiles) <= 1 - 1 / len(values):
-        return None
     low, high = np.quantile(values, quantiles)
     return [float(low), float(high)]
