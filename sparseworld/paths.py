@@ -40,8 +40,8 @@ def export_source_files() -> list[tuple[str, Path]]:
     """(package, file) of the code an export is made from: every module of ``sparseworld.models``
     but its training code, of ``sparseworld.export``, and the runtime's contracts, config and
     spec (found without importing them)."""
-    files = [(p, f) for p in ("sparseworld.models", "sparseworld.export")
-             for f in sorted(_package_root(p).rglob("*.py")) if "training" not in f.relative_to(_package_root(p)).parts]
+    files = [(p, f) for p in ("sparseworld.models", "sparseworld.export") for root in [_package_root(p)]
+             for f in sorted(root.rglob("*.py")) if "training" not in f.relative_to(root).parts]
     return files + [("sparseworld.runtime", _package_root("sparseworld.runtime") / n)
                     for n in ("contracts.py", "config.py", "spec.py")]
 
