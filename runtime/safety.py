@@ -5,7 +5,8 @@ boxes that are tall prisms, so that penetration is always resolved in the ground
 
 SAV of one ego trajectory (``tau [P, 2]`` of the ego reference point) against agent
 boxes ``[P, K, 5]``: at step t the ego box sits at ``tau_t`` plus ``center_offset`` along
-its heading ``psi_t`` (:func:`trajectory_headings`). For every agent box, ``d_k`` is the
+its heading ``psi_t`` (:func:`plan_headings`, the heading the evaluation's box-collision
+protocol gives a plan, so ATS checks the boxes that protocol scores). For every agent box, ``d_k`` is the
 signed distance (fcl distance when disjoint; minus the penetration depth of fcl's
 collision query with contacts when overlapping, which for two boxes is the exact minimum
 translation) and ``n_k`` the unit vector pushing the ego away (disjoint: from the agent's
@@ -26,6 +27,7 @@ import numpy as np
 
 THETA = 0.5  # metres of clearance the adjustment asks for
 MIN_HEADING_STEP = 0.2  # metres: shorter steps keep the previous heading
+STATIONARY_PLAN = 0.5  # metres: a plan ending this close to its first point heads straight on (yaw 0)
 _PRISM_HEIGHT = 100.0
 
 
@@ -55,11 +57,26 @@ def trajectory_headings(traj: np.ndarray, start: np.ndarray | None = None,
     return np.where(last >= 0, carried, np.asarray(start_yaw, np.float64)[..., None])
 
 
+def plan_headings(traj: np.ndarray) -> np.ndarray:
+    """The ego's heading at each waypoint of plans ``traj [..., P, 2]`` that start after the
+    origin, as SparseDrive's ``get_yaw`` (the box-collision protocol): the direction of the
+    central difference (the origin before the first waypoint, a backward difference at the
+    last); 0 along a plan whose last point lies within ``STATIONARY_PLAN`` of its first.
+    A plan that creeps backwards therefore heads backwards, its box turned about the
+    reference point."""
+    traj = np.asarray(traj, dtype=np.float64)
+    path = np.concatenate([np.zeros_like(traj[..., :1, :]), traj], axis=-2)  # [..., P + 1, 2]
+    d = np.concatenate([path[..., 2:, :] - path[..., :-2, :], path[..., -1:, :] - path[..., -2:-1, :]], axis=-2)
+    yaw = np.arctan2(d[..., 1], d[..., 0])
+    still = np.linalg.norm(traj[..., -1, :] - traj[..., 0, :], axis=-1) < STATIONARY_PLAN
+    return np.where(still[..., None], 0.0, yaw)
+
+
 def ego_boxes(traj: np.ndarray, size: tuple[float, float], center_offset: float) -> np.ndarray:
-    """Ego boxes ``[..., P, 5]`` along trajectories ``[..., P, 2]`` of its reference point."""
+    """Ego boxes ``[..., P, 5]`` along plans ``[..., P, 2]`` of its reference point (:func:`plan_headings`)."""
     traj = np.asarray(traj, dtype=np.float64)
     out = np.empty(traj.shape[:-1] + (5,))
-    out[..., 2] = yaw = trajectory_headings(traj)
+    out[..., 2] = yaw = plan_headings(traj)
     out[..., 0] = traj[..., 0] + center_offset * np.cos(yaw)
     out[..., 1] = traj[..., 1] + center_offset * np.sin(yaw)
     out[..., 3:] = size

@@ -29,7 +29,7 @@ def _random_case(rng: np.random.Generator, k: int = 10):
     t = 0.5 * np.arange(1, 7)
     heading = yaw_rate * t
     traj = np.cumsum(0.5 * speed * np.stack([np.cos(heading), np.sin(heading)], -1), axis=0)
-    if rng.random() < 0.2:  # a standing ego: headings kept from the start
+    if rng.random() < 0.2:  # a standing ego: a stationary plan, heading 0
         traj = rng.normal(scale=0.05, size=(6, 2))
     ego = S.ego_boxes(traj, EGO_SIZE, OFFSET)
     boxes = np.zeros((6, k, 5))
@@ -86,6 +86,34 @@ def test_headings_agree_with_the_runtime():
     np.testing.assert_allclose(T.trajectory_headings(_t(traj)).numpy(), S.trajectory_headings(traj), atol=1e-9)
     np.testing.assert_allclose(T.trajectory_headings(_t(traj), _t(start), _t(yaw0)).numpy(),
                                S.trajectory_headings(traj, start, yaw0), atol=1e-9)
+    plans = np.concatenate([traj, 0.1 * traj])  # moving plans and stationary ones
+    np.testing.assert_allclose(T.plan_headings(_t(plans)).numpy(), S.plan_headings(plans), atol=1e-9)
+
+
+def test_plan_headings_follow_the_box_protocol():
+    """SparseDrive's get_yaw: central differences; 0 when the plan ends within 0.5 m of its start."""
+    creep_back = np.array([[-0.09, 0.01], [-0.08, 0.01], [0.0, 0.0], [0.2, 0.0], [0.4, 0.0], [0.6, 0.0]])
+    yaw = S.plan_headings(creep_back)
+    assert yaw[0] == pytest.approx(math.atan2(0.01, -0.08))  # from the origin to the second point: backwards
+    assert yaw[-1] == pytest.approx(0.0)  # a backward difference at the last point
+    assert np.all(S.plan_headings(0.5 * creep_back) == 0.0)  # ends 0.3 m from its start: stationary
+    arc = np.stack([np.sin(np.arange(1, 7) / 4), 1 - np.cos(np.arange(1, 7) / 4)], -1) * 10  # radius 10 m
+    np.testing.assert_allclose(S.plan_headings(arc)[:-1], np.arange(1, 6) / 4, atol=1e-12)  # the tangent
+
+
+def test_sav_sees_the_car_behind_a_plan_that_creeps_backwards():
+    """The backward creep turns the ego box about its reference point onto the car behind it,
+    for the runtime and the loss alike; the loss's gradient stays finite on such short steps."""
+    creep_back = np.array([[-0.09, 0.01], [-0.08, 0.01], [0.0, 0.0], [0.2, 0.0], [0.4, 0.0], [0.6, 0.0]])
+    behind = np.array([-2.0 - 2.5, 0.0, 0.0, 4.0, 1.9])  # its front 0.5 m behind the reference point
+    boxes, mask = np.broadcast_to(behind, (6, 1, 5)).copy(), np.ones((6, 1), bool)
+    want = S.sav_vectors(creep_back, EGO_SIZE, OFFSET, boxes, mask, THETA)
+    assert want[0, 0] > 1.0 and np.all(want[2:] == 0.0)  # pushed forward at the backward steps only
+    traj = _t(creep_back).requires_grad_(True)
+    got = T.sav_vectors(traj, EGO_SIZE, OFFSET, _t(boxes), torch.as_tensor(mask), THETA)
+    np.testing.assert_allclose(got.detach().numpy(), want, atol=1e-4)
+    T.safety_critical_loss(got).backward()
+    assert torch.isfinite(traj.grad).all() and traj.grad[0, 0] < 0  # descending moves the first point forward
 
 
 def _ahead(gap: float) -> np.ndarray:

@@ -294,6 +294,29 @@ def test_the_refiners_train_on_their_own_scenes(cache, tmp_path):
                 tmp_path / "v.safetensors", threads=1, progress=False)
 
 
+def test_each_refiner_keeps_the_weights_of_its_own_best_validated_step(cache, tmp_path):
+    from sparseworld.models.training.loop import SELECTED_ON, selection_loss
+    tc = _config(cache, data=(f"{NUSCENES_0061}@0",), stages=(1, 3), steps=(2, 1, 6),
+                 lr=(3e-3, 3e-3, 3e-2), val=(str(NGSIM_SCENE),), val_every=1)
+    t = Trainer(tc, tmp_path / "m.safetensors", threads=1, progress=False)
+    t.run()
+    vals = [v for v in t.val_history if v["stage"] == 3]
+    assert [v["step"] for v in vals] == [1, 2, 3, 4, 5, 6]
+    for v in vals:  # the two refiners' own losses make up the stage's
+        assert sum(selection_loss(n, v, tc.weights) for n in SELECTED_ON) == pytest.approx(v["loss"], rel=1e-6)
+    chosen = vals[-1]["selected_steps"]
+    for n in SELECTED_ON:
+        assert chosen[n] == min(vals, key=lambda v: selection_loss(n, v, tc.weights))["step"]
+    assert len(set(chosen.values())) == 2, chosen  # the motion loss jumps at this rate: the two part ways
+    # each refiner holds the weights it had at its step: the same run stopped there has them too
+    _, stages, _ = load_checkpoint(tmp_path / "m.safetensors")
+    for n, step in chosen.items():
+        part = Trainer(tc, tmp_path / f"{n}.safetensors", threads=1, progress=False)
+        part.run(until=tc.steps[0] + step)
+        got, want = stages[n].state_dict(), part.stages[n].state_dict()
+        assert all(torch.equal(got[k], want[k]) for k in got), n
+
+
 def test_the_default_refiner_scenes_leave_out_the_baseline_heads_sumo_and_nuscenes_scenes():
     from sparseworld.models.training.command import default_data, default_refiner_data
     base, refiners = default_data(), default_refiner_data()

@@ -79,8 +79,8 @@ the NGSIM train split and the nuScenes-mini scenes {', '.join(NUSCENES_TRAIN[:3]
 3): the SUMO scenes of {SUMO_REFINERS}@0,2, made with another seed, and the NGSIM train
 split, without the nuScenes scenes: the refiners learn to correct the baseline head's
 errors, and on scenes it trained on those are smaller than on new ones. Default validation
-(model selection: each stage keeps its weights with the lowest validation loss, never
-trained on): the NGSIM val split.
+(model selection: each stage keeps its weights with the lowest validation loss, each
+refiner those with the lowest of its own losses; never trained on): the NGSIM val split.
 
 retrain the shipped model's recipe (about 80-95 minutes on 2 CPU cores by its stages' times;
 it should give the shipped file's stages 1 and 2 bit for bit at --threads 2, not its stage 3,

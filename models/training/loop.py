@@ -25,6 +25,11 @@ head's features (detached) are pushed after every step. The first keyframes of a
 see an empty or short cache, later ones a full one, as at inference; a finished stream
 takes the next sequence of a seeded shuffle and resets its cache.
 
+**Model selection.** Every ``val_every`` steps (and at its end) a stage is validated on the
+``val`` scenes and each trained module keeps its weights from the step with its lowest
+validation loss: the stage's total loss, but for a module whose own losses separate from the
+others' (``SELECTED_ON``: the two refiners, which share no loss term), those alone.
+
 **Determinism and resume.** Initial weights come from stage 1's seed, each stage's sequence
 order from (its seed, rank, epoch); there is no other randomness. The training state (weights,
 optimizer moments, every stream's position and memory queue, the loss history) is saved
@@ -71,9 +76,12 @@ from .data import INPUT_FIELDS, DataConfig, SequenceKey, SequenceStore, collate,
     sequence_keys
 from .scl import DEFAULT_THETA, forecast_boxes, motion_boxes, safety_critical_loss, sav_vectors
 
-STATE_FORMAT = "sparseworld-train-state-2"  # 2: the memory queues keep map centroids
+STATE_FORMAT = "sparseworld-train-state-3"  # 2: the memory queues keep map centroids; 3: a best step per module
 STAGE_NAMES = {1: "baseline", 2: "world", 3: "refiners"}
 TRAINED = {1: ("baseline_head",), 2: ("dreamer_step", "future_planner"), 3: ("motion_refiner", "planning_refiner")}
+# the validation losses (LossWeights fields) that select a module on its own; the others: the stage's total
+SELECTED_ON = {"motion_refiner": ("motion_reg", "motion_cls"),
+               "planning_refiner": ("plan_reg", "plan_cls", "plan_status", "scl")}
 SCL_MIN_SCORE = 0.3  # agents below this confidence are not obstacles of the Safety-Critical Loss
 STATUS_TARGET = [EGO_STATUS_FIELDS.index(f) for f in PLAN_STATUS_FIELDS]  # the ego status fields plans predict
 
@@ -460,6 +468,13 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
     return loss + w.scl * logs["scl"]
 
 
+def selection_loss(name: str, res: dict[str, float], w: L.LossWeights) -> float:
+    """The validation loss that selects module ``name``'s weights (``SELECTED_ON``), from the
+    validation means ``res``."""
+    terms = SELECTED_ON.get(name)
+    return res["loss"] if terms is None else sum(getattr(w, k) * res[k] for k in terms)
+
+
 def motion_plan_losses(motion: dict, plan: dict, batch: dict, w: L.LossWeights, logs: dict) -> torch.Tensor:
     """SparseDrive's motion and planning losses (stage 1 on the baseline head's outputs, stage 3 on
     the refiners'), logged and weighted."""
@@ -584,7 +599,7 @@ class Trainer:
         self.info_extra: dict = {}
         self.streams: Streams | None = None
         self.optim: torch.optim.Optimizer | None = None
-        self.best: tuple[float, dict, int] | None = None  # (validation loss, weights of the stage, step)
+        self.best: dict[str, tuple[float, dict, int]] = {}  # per module: (validation loss, its weights, step)
         self._pending_optim = self._pending_streams = self._pending_best = None  # set by resume()
         self.anchors_fitted = init is not None  # a checkpoint brings its anchors
 
@@ -613,7 +628,7 @@ class Trainer:
             self.model = nn.parallel.DistributedDataParallel(self.objective, find_unused_parameters=True)
         keys = self.refiner_keys if stage == 3 else self.keys
         self.streams = Streams(self.store, keys, self.cfg, self.tc.batch[i], self.tc.seed[i] * 1000 + stage, self.d)
-        self.best = None
+        self.best = {}
 
     def fit_anchors(self) -> None:
         """k-means mode anchors from the offset-0 training sequences (rank 0; broadcast to the others)."""
@@ -652,8 +667,7 @@ class Trainer:
             if resumed_optim is not None:
                 self.optim.load_state_dict(resumed_optim)
                 self.streams.load_state(*self._pending_streams)
-                if self._pending_best is not None:
-                    self.best = self._pending_best
+                self.best = self._pending_best or {}
                 resumed_optim = self._pending_optim = None
             if not self._run_stage(stage, start, until):
                 self.elapsed = time.perf_counter() - start
@@ -764,16 +778,15 @@ class Trainer:
         if self.progress:
             tqdm.write(f"val stage {stage} step {self.step}: " + ", ".join(
                 f"{k} {v:.3f}" for k, v in res.items() if k != "frames"), file=sys.stderr)
-        names = TRAINED[stage]
-        if self.best is None or res["loss"] < self.best[0]:
-            self.best = (res["loss"], {n: {k: v.clone() for k, v in self.stages[n].state_dict().items()}
-                                       for n in names}, self.step)
-        if final and self.best is not None and self.best[2] != self.step:
-            for n in names:  # model selection: the best validated weights of this stage
-                self.stages[n].load_state_dict(self.best[1][n])
-            self.val_history[-1]["selected_step"] = self.best[2]
-        elif final:
-            self.val_history[-1]["selected_step"] = self.step
+        for n in TRAINED[stage]:
+            loss = selection_loss(n, res, self.tc.weights)
+            if n not in self.best or loss < self.best[n][0]:
+                self.best[n] = (loss, {k: v.clone() for k, v in self.stages[n].state_dict().items()}, self.step)
+        if final:  # model selection: each module's best validated weights
+            for n, (_, weights, step) in self.best.items():
+                if step != self.step:
+                    self.stages[n].load_state_dict(weights)
+            self.val_history[-1]["selected_steps"] = {n: b[2] for n, b in self.best.items()}
 
     # --- checkpoint and training state
 
@@ -812,8 +825,8 @@ class Trainer:
             for r, (meta, t) in enumerate(self._gather_streams()):
                 streams_meta.append(meta)
                 tensors.update({f"streams.{r}.{k}": v for k, v in t.items()})
-        if self.best is not None and self.stage_index < len(self.tc.stages):
-            for n, sd in self.best[1].items():
+        if self.stage_index < len(self.tc.stages):
+            for n, (_, sd, _) in self.best.items():
                 tensors.update({f"best.{n}.{k}": v for k, v in sd.items()})
         meta = {"format": STATE_FORMAT, "config": json.dumps(self.cfg.to_dict()), "train": self.tc.to_json(),
                 "progress": json.dumps({"stage_index": self.stage_index, "step": self.step,
@@ -821,7 +834,7 @@ class Trainer:
                                         "world": self.d.world, "history": self.history,
                                         "val_history": self.val_history, "info_extra": self.info_extra,
                                         "optim": optim_meta, "streams": streams_meta,
-                                        "best": None if self.best is None else [self.best[0], self.best[2]]})}
+                                        "best": {n: [b[0], b[2]] for n, b in self.best.items()}})}
         self.state_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.state_path.with_suffix(".tmp")
         save_file(tensors, str(tmp), metadata=meta)
@@ -863,11 +876,9 @@ class Trainer:
             r = t.d.rank
             t._pending_streams = (prog["streams"][r], {k[len(f"streams.{r}."):]: v for k, v in tensors.items()
                                                        if k.startswith(f"streams.{r}.")})
-            if prog["best"] is not None:
-                stage = tc.stages[t.stage_index]
-                best = {n: {k[len(f"best.{n}."):]: v for k, v in tensors.items() if k.startswith(f"best.{n}.")}
-                        for n in TRAINED[stage]}
-                t._pending_best = (prog["best"][0], best, prog["best"][1])
+            t._pending_best = {n: (loss, {k[len(f"best.{n}."):]: v for k, v in tensors.items()
+                                          if k.startswith(f"best.{n}.")}, step)
+                               for n, (loss, step) in prog["best"].items()}
         return t
 
 

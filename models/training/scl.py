@@ -5,8 +5,10 @@ tau_t and the agent boxes k of that step (``runtime/safety.py`` computes the sam
 numpy + python-fcl for Adaptive Trajectory Selection; ``tests/test_scl.py`` checks that
 both agree to 1e-4):
 
-- ego heading psi_t = atan2(tau_t - tau_{t-1}) with tau_0 = the origin, keeping the
-  previous heading (psi_0 = 0) when the step is shorter than ``MIN_HEADING_STEP``;
+- ego heading psi_t as the box-collision protocol's (``runtime.safety.plan_headings``,
+  SparseDrive's get_yaw): atan2 of the central difference tau_{t+1} - tau_{t-1} (tau_0 = the
+  origin; a backward difference at the last step), 0 along a plan whose last point lies within
+  ``STATIONARY_PLAN`` of its first;
   ego box centre = tau_t + center_offset * (cos psi_t, sin psi_t), size (length, width);
 - d_k = signed distance of the two rectangles: the distance between their closest points
   when disjoint, minus the penetration depth (minimum translation distance) when they
@@ -16,13 +18,14 @@ both agree to 1e-4):
 - L_scl = sum_t ||v_t|| / #{t : ||v_t|| > 0}, zero when no step needs adjusting.
 
 Everything is batched over leading dimensions and differentiable with respect to the
-ego trajectory (positions and, through the headings, their differences).
+ego trajectory (positions and, through the headings, their differences where these are at
+least ``MIN_HEADING_STEP`` long: a shorter one's direction is a constant of the loss).
 """
 from __future__ import annotations
 
 import torch
 
-from sparseworld.runtime.safety import MIN_HEADING_STEP  # the twins share the heading rule
+from sparseworld.runtime.safety import MIN_HEADING_STEP, STATIONARY_PLAN  # the twins share the heading rules
 from sparseworld.runtime.spec import ANCHOR_COS, ANCHOR_LOG_SIZE, ANCHOR_SIN, ANCHOR_VXY, ANCHOR_XY
 from sparseworld.runtime.safety import THETA as DEFAULT_THETA  # m: the safety margin
 
@@ -47,6 +50,17 @@ def trajectory_headings(traj: torch.Tensor, start: torch.Tensor | None = None,
         out.append(prev_yaw)
         prev_pt = traj[..., t, :]
     return torch.stack(out, -1)
+
+
+def plan_headings(traj: torch.Tensor) -> torch.Tensor:
+    """The ego's headings ``[..., P]`` along plans ``[..., P, 2]`` (``runtime.safety.plan_headings``)."""
+    path = torch.cat([torch.zeros_like(traj[..., :1, :]), traj], -2)  # [..., P + 1, 2]
+    d = torch.cat([path[..., 2:, :] - path[..., :-2, :], path[..., -1:, :] - path[..., -2:-1, :]], -2)
+    steady = (d * d).sum(-1, keepdim=True) >= MIN_HEADING_STEP ** 2  # atan2's gradient grows as 1 / |d|
+    d = torch.where(steady, d, d.detach())
+    yaw = torch.atan2(d[..., 1], d[..., 0])
+    still = (traj[..., -1, :] - traj[..., 0, :]).norm(dim=-1) < STATIONARY_PLAN
+    return torch.where(still[..., None], torch.zeros_like(yaw), yaw)
 
 
 def box_corners(center: torch.Tensor, yaw: torch.Tensor, length: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
@@ -111,7 +125,7 @@ def sav_vectors(ego_xy: torch.Tensor, ego_size, center_offset, agent_boxes: torc
     lead = ego_xy.shape[:-2]
     size = torch.as_tensor(ego_size, dtype=ego_xy.dtype).expand(*lead, 2)
     offset = torch.as_tensor(center_offset, dtype=ego_xy.dtype).expand(lead)
-    yaw = trajectory_headings(ego_xy)  # [..., P]
+    yaw = plan_headings(ego_xy)  # [..., P]
     heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
     centre = ego_xy + offset[..., None, None] * heading  # [..., P, 2]
     ego = box_corners(centre, yaw, size[..., None, 0].expand_as(yaw), size[..., None, 1].expand_as(yaw))

@@ -37,7 +37,7 @@ import numpy as np
 
 from sparseworld.runtime.frames import GroundTruth
 from sparseworld.runtime.predictions import PLAN_CANDIDATES, EgoPlan, decode_boxes
-from sparseworld.runtime.safety import trajectory_headings
+from sparseworld.runtime.safety import plan_headings, trajectory_headings
 from sparseworld.runtime.spec import AGENT_CLASSES, KEYFRAME_DT, PLAN_STEPS
 
 from .bootstrap import paired_interval
@@ -45,7 +45,6 @@ from .bootstrap import paired_interval
 EGO_LENGTH, EGO_WIDTH = 4.084, 1.85  # VAD / SparseDrive ego footprint
 BEV_HALF_RANGE, BEV_RESOLUTION = 50.0, 0.5  # VAD's 200 x 200 raster
 RASTER_CLASSES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")  # VAD's vehicle and human categories
-STATIONARY_PLAN = 0.5  # m: SparseDrive's get_yaw points a plan this short forward
 HEADING_MIN_STEP = 0.5 * KEYFRAME_DT  # m per step: slower obstacles keep their last heading
 SECONDS = (1, 2, 3)
 PLAN_METRICS = ("L2", "collision_vad", "collision_box")  # per candidate, in the order of the per-frame rows
@@ -71,16 +70,6 @@ def obstacles(gt: GroundTruth, steps: int = PLAN_STEPS) -> Obstacles:
     fut, fmask = gt.agent_future[m, :steps].astype(np.float64), gt.agent_future_mask[m, :steps]
     yaw = trajectory_headings(fut, box.center, box.yaw, HEADING_MIN_STEP, fmask)
     return Obstacles(center=fut.transpose(1, 0, 2), yaw=yaw.T, size=box.size[:, :2], valid=fmask.T, cls=a.cls[m])
-
-
-def trajectory_yaw(trajs: np.ndarray) -> np.ndarray:
-    """SparseDrive's ``get_yaw`` for ``trajs [C, T, 2]`` starting after the origin: ``[C, T]``."""
-    path = np.concatenate([np.zeros((len(trajs), 1, 2)), trajs], axis=1)  # [C, T + 1, 2]
-    d = np.concatenate([path[:, 2:] - path[:, :-2], path[:, -1:] - path[:, -2:-1]], axis=1)  # [C, T, 2]
-    yaw = np.arctan2(d[..., 1], d[..., 0])
-    still = np.linalg.norm(trajs[:, -1] - trajs[:, 0], axis=-1) < STATIONARY_PLAN
-    yaw[still] = 0.0
-    return yaw
 
 
 def box_corners(center: np.ndarray, yaw: np.ndarray, length, width) -> np.ndarray:
@@ -114,8 +103,9 @@ def collide_raster(trajs: np.ndarray, obs: Obstacles, offset: float) -> np.ndarr
 
 
 def collide_boxes(trajs: np.ndarray, obs: Obstacles, offset: float) -> np.ndarray:
-    """SparseDrive's test for ``trajs [C, T, 2]``: ``[C, T]`` bool (separating axis theorem)."""
-    yaw = trajectory_yaw(trajs)
+    """SparseDrive's test for ``trajs [C, T, 2]``: ``[C, T]`` bool (separating axis theorem; the ego
+    heads as SparseDrive's ``get_yaw``, ``runtime.safety.plan_headings``, which ATS uses too)."""
+    yaw = plan_headings(trajs)
     centre = trajs + offset * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
     ego = box_corners(centre, yaw, EGO_LENGTH, EGO_WIDTH)  # [C, T, 4, 2]
     other = box_corners(obs.center, obs.yaw, obs.size[:, 0], obs.size[:, 1])  # [T, N, 4, 2]
