@@ -301,7 +301,7 @@ def test_each_refiner_keeps_the_weights_of_its_own_best_validated_step(cache, tm
     t = Trainer(tc, tmp_path / "m.safetensors", threads=1, progress=False)
     t.run()
     vals = [v for v in t.val_history if v["stage"] == 3]
-    assert [v["step"] for v in vals] == [1, 2, 3, 4, 5, 6]
+    assert [v["step"] for v in vals] == [0, 1, 2, 3, 4, 5, 6]  # step 0: the warm start
     for v in vals:  # the two refiners' own losses make up the stage's
         assert sum(selection_loss(n, v, tc.weights) for n in SELECTED_ON) == pytest.approx(v["loss"], rel=1e-6)
     chosen = vals[-1]["selected_steps"]

@@ -25,10 +25,12 @@ head's features (detached) are pushed after every step. The first keyframes of a
 see an empty or short cache, later ones a full one, as at inference; a finished stream
 takes the next sequence of a seeded shuffle and resets its cache.
 
-**Model selection.** Every ``val_every`` steps (and at its end) a stage is validated on the
-``val`` scenes and each trained module keeps its weights from the step with its lowest
-validation loss: the stage's total loss, but for a module whose own losses separate from the
-others' (``SELECTED_ON``: the two refiners, which share no loss term), those alone.
+**Model selection.** At its first step, every ``val_every`` steps and at its end a stage is
+validated on the ``val`` scenes and each trained module keeps its weights from the step with
+its lowest validation loss: the stage's total loss, but for a module whose own losses separate
+from the others' (``SELECTED_ON``: the two refiners, which share no loss term), those alone.
+Step 0 is the warm start, so a refiner that never validates better than the baseline head it
+starts as (``warm_start``) ships as that copy.
 
 **Determinism and resume.** Initial weights come from stage 1's seed, each stage's sequence
 order from (its seed, rank, epoch); there is no other randomness. The training state (weights,
@@ -693,6 +695,8 @@ class Trainer:
         bar = tqdm(total=steps, initial=self.step, desc=f"stage {stage} {STAGE_NAMES[stage]}", unit="step",
                    disable=not self.progress, file=sys.stderr, dynamic_ncols=True)
         window: dict[str, list[float]] = {}
+        if self.val_keys and self.step == 0:  # the warm start is a candidate too
+            self._validate(stage, start)
         while self.step < steps:
             if until is not None and self.global_step() >= until:
                 bar.close()
