@@ -133,8 +133,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     s.add_argument("--theta", type=float, default=THETA,
                    help=f"safety margin of the Safety-Critical Loss, m (default {THETA})")
     s.add_argument("--val-every", type=int, default=schedule.VAL_EVERY,
-                   help=f"validate every N steps and keep each stage's best weights (default {schedule.VAL_EVERY}; "
-                        "0: at stage ends only)")
+                   help=f"validate at each stage's start (its warm start), every N steps and at its end, and keep "
+                        f"each module's best-validated weights (default {schedule.VAL_EVERY}; 0: at start and "
+                        "end only)")
     o = p.add_argument_group("output and runs")
     o.add_argument("--out", type=Path, default=None,
                    help="checkpoint to write (default out/train/CONFIG.safetensors)")
