@@ -106,7 +106,7 @@ class TrainConfig:
     seed: tuple[int, int, int] = schedule.SEEDS  # data order per stage; stage 1's also the initial weights
     oracle_offsets: tuple[int, ...] = schedule.ORACLE_OFFSETS
     theta: float = DEFAULT_THETA
-    val_every: int = schedule.VAL_EVERY  # steps between validations (0: only at the end of each stage)
+    val_every: int = schedule.VAL_EVERY  # steps between validations (0: only at the start and end of each stage)
     log_every: int = schedule.LOG_EVERY
     save_every: int = schedule.SAVE_EVERY
     cache: str = schedule.CACHE
