@@ -695,12 +695,12 @@ class Trainer:
         bar = tqdm(total=steps, initial=self.step, desc=f"stage {stage} {STAGE_NAMES[stage]}", unit="step",
                    disable=not self.progress, file=sys.stderr, dynamic_ncols=True)
         window: dict[str, list[float]] = {}
-        if self.val_keys and self.step == 0:  # the warm start is a candidate too
-            self._validate(stage, start)
         while self.step < steps:
             if until is not None and self.global_step() >= until:
                 bar.close()
                 return False
+            if self.val_keys and self.step == 0:  # the warm start is a candidate too (once, also on resume)
+                self._validate(stage, start)
             lr = lr_at(self.step, steps, self.tc.lr[i], self.tc.warmup)
             for g in self.optim.param_groups:
                 g["lr"] = lr
