@@ -74,6 +74,35 @@ def test_plan_loss_uses_the_modes_of_the_ground_truth_command_only():
     assert cls.item() == pytest.approx(math.log(2))
 
 
+def test_plan_classification_target_mixes_the_teachers_scores_by_its_share():
+    p = 2
+    plan = torch.zeros(1, 3, 2, p, 2)
+    plan[0, 0, 1] = 1.0  # command 0: mode 1 is the best (the target is 1 everywhere)
+    target, mask = torch.ones(1, p, 2), torch.ones(1, p, dtype=torch.bool)
+    score = torch.tensor([[[0.8, 0.2], [0.5, 0.5], [0.5, 0.5]]])
+    teacher = torch.tensor([[[0.25, 0.75], [0.9, 0.1], [0.9, 0.1]]])  # other commands' rows must not count
+    command = torch.tensor([0])
+    gt = -math.log(0.2)
+    soft = -(0.25 * math.log(0.8) + 0.75 * math.log(0.2))
+    for share, want in ((0.0, gt), (1.0, soft), (0.25, 0.75 * gt + 0.25 * soft)):
+        reg, cls = L.plan_loss(plan, score, command, target, mask, teacher, share)
+        assert cls.item() == pytest.approx(want, rel=1e-6)
+        assert reg.item() == pytest.approx(0.0)  # the teacher changes the scores' target only
+    # no valid step: no row counts
+    assert L.plan_loss(plan, score, command, target, ~mask, teacher, 1.0)[1].item() == 0.0
+
+
+def test_selected_plan_is_the_most_likely_mode_of_the_command_and_its_l1_counts_valid_steps():
+    plan = torch.zeros(1, 3, 2, 2, 2)
+    plan[0, 2, 0] = 3.0  # command 2, mode 0
+    plan[0, 2, 1] = 7.0
+    score = torch.tensor([[[0.1, 0.9], [0.1, 0.9], [0.6, 0.4]]])
+    selected = L.selected_plan(plan, score, torch.tensor([2]))
+    assert torch.equal(selected, torch.full((1, 2, 2), 3.0))
+    mask = torch.tensor([[True, False]])
+    assert L.trajectory_l1(selected, torch.zeros(1, 2, 2), mask).item() == pytest.approx(6.0)  # |3| * 2, step 0
+
+
 def test_focal_loss_known_values():
     prob = torch.tensor([0.5, 0.9, 0.2])
     target = torch.tensor([True, True, False])

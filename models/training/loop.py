@@ -12,10 +12,10 @@ Stages (each with its own AdamW, warm-up and cosine decay, gradient clipping):
    futures seen from its predicted ego frame.
 3. **refiners** (``motion_refiner`` + ``planning_refiner``), the world model frozen: the
    motion loss (on the refiner's learned modes alone, ``learned_only=True``: the forecast mode
-   joins them at inference), the planning loss and the Safety-Critical Loss on the selected
-   plan. They
-   may train on their own scenes (``TrainConfig.refiner_data``): a refiner learns to correct
-   the baseline head's errors, and on the scenes that head was trained on those errors are
+   joins them at inference), the planning loss (the mode scores distilled from the baseline
+   head's, ``LossWeights.plan_distill``), L1 and the Safety-Critical Loss on the selected plan
+   (the one inference uses). They may train on their own scenes (``TrainConfig.refiner_data``):
+   a refiner learns to correct the baseline head's errors, and on the scenes that head was trained on those errors are
    smaller than on new ones (stacking on held-out data).
 
 **History.** Training streams scenes the way inference does (Sparse4D/SparseDrive's
@@ -83,7 +83,7 @@ STAGE_NAMES = {1: "baseline", 2: "world", 3: "refiners"}
 TRAINED = {1: ("baseline_head",), 2: ("dreamer_step", "future_planner"), 3: ("motion_refiner", "planning_refiner")}
 # the validation losses (LossWeights fields) that select a module on its own; the others: the stage's total
 SELECTED_ON = {"motion_refiner": ("motion_reg", "motion_cls"),
-               "planning_refiner": ("plan_reg", "plan_cls", "plan_status", "scl")}
+               "planning_refiner": ("plan_reg", "plan_cls", "plan_selected_reg", "plan_status", "scl")}
 SCL_MIN_SCORE = 0.3  # agents below this confidence are not obstacles of the Safety-Critical Loss
 STATUS_TARGET = [EGO_STATUS_FIELDS.index(f) for f in PLAN_STATUS_FIELDS]  # the ego status fields plans predict
 
@@ -119,7 +119,8 @@ class TrainConfig:
     @classmethod
     def from_json(cls, text: str) -> "TrainConfig":
         d = json.loads(text)
-        d["weights"] = L.LossWeights(**d["weights"])
+        # stage 3's selected-plan L1 and score distillation: absent in records before they existed (not used then)
+        d["weights"] = L.LossWeights(**{"plan_selected_reg": 0.0, "plan_distill": 0.0, **d["weights"]})
         for k in ("data", "val", "stages", "steps", "batch", "lr", "oracle_offsets"):
             d[k] = tuple(d[k])
         d["refiner_data"] = tuple(d.get("refiner_data", ()))  # absent in records before it existed
@@ -454,10 +455,9 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
     # the learned modes alone: winner-take-all with the forecast mode among them did worse (run14)
     motion = dict(zip(mr.contract.output_names, mr(*[feeds[k] for k in mr.contract.input_names], learned_only=True)))
     plan = dict(zip(pr.contract.output_names, pr(*[feeds[k] for k in pr.contract.input_names])))
-    loss = motion_plan_losses(motion, plan, batch, w, logs)
-    trajs, probs = L.command_plans(plan["plan"], plan["plan_score"], batch["command"])
-    pick = probs.detach().argmax(-1)
-    selected = trajs[torch.arange(trajs.shape[0]), pick]  # [B, P, 2]
+    loss = motion_plan_losses(motion, plan, batch, w, logs, teacher=base["plan_score"])
+    selected = L.selected_plan(plan["plan"], plan["plan_score"], batch["command"])  # [B, P, 2]
+    logs["plan_selected_reg"] = L.trajectory_l1(selected, batch["ego_future"], batch["ego_future_mask"])
     # obstacles: the current agents along the world model's forecast and along the baseline's best motion
     # mode (as Adaptive Trajectory Selection does); each plan keeps the worse of the two
     obstacle = (batch["agent_mask"] & (batch["agent_score"] >= SCL_MIN_SCORE))[:, None].expand(-1, cfg.plan_steps, -1)
@@ -467,7 +467,7 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
         sav = sav_vectors(selected, batch["ego_size"], batch["center_offset"], boxes.detach(), obstacle, tc.theta)
         per_forecast.append(safety_critical_loss(sav))
     logs["scl"] = torch.stack(per_forecast).amax(0).mean()
-    return loss + w.scl * logs["scl"]
+    return loss + w.plan_selected_reg * logs["plan_selected_reg"] + w.scl * logs["scl"]
 
 
 def selection_loss(name: str, res: dict[str, float], w: L.LossWeights) -> float:
@@ -477,15 +477,18 @@ def selection_loss(name: str, res: dict[str, float], w: L.LossWeights) -> float:
     return res["loss"] if terms is None else sum(getattr(w, k) * res[k] for k in terms)
 
 
-def motion_plan_losses(motion: dict, plan: dict, batch: dict, w: L.LossWeights, logs: dict) -> torch.Tensor:
+def motion_plan_losses(motion: dict, plan: dict, batch: dict, w: L.LossWeights, logs: dict,
+                       teacher: torch.Tensor | None = None) -> torch.Tensor:
     """SparseDrive's motion and planning losses (stage 1 on the baseline head's outputs, stage 3 on
-    the refiners'), logged and weighted."""
+    the refiners', the plan scores distilled from ``teacher``, the baseline head's, by the share
+    ``w.plan_distill``), logged and weighted."""
     agent_ok = batch["agent_mask"] & (batch["track_id"] >= 0)
     logs["motion_reg"], logs["motion_cls"] = L.motion_loss(motion["motion"], motion["motion_score"],
                                                            batch["agent_future"], batch["agent_future_mask"], agent_ok,
                                                            batch["agent_class"], w.motion_pedestrian)
     logs["plan_reg"], logs["plan_cls"] = L.plan_loss(plan["plan"], plan["plan_score"], batch["command"],
-                                                     batch["ego_future"], batch["ego_future_mask"])
+                                                     batch["ego_future"], batch["ego_future_mask"], teacher,
+                                                     w.plan_distill)
     logs["plan_status"] = L.status_loss(plan["plan_status"], batch["ego_status"][:, STATUS_TARGET])
     return (w.motion_reg * logs["motion_reg"] + w.motion_cls * logs["motion_cls"] + w.plan_reg * logs["plan_reg"]
             + w.plan_cls * logs["plan_cls"] + w.plan_status * logs["plan_status"])

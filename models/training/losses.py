@@ -4,7 +4,10 @@
   one with the smallest mean displacement over the valid future steps; L1 on that mode's
   trajectory and cross-entropy of the mode probabilities towards it.
 - Planning: the same over the plan modes of the ground-truth command only, plus L1 on the
-  predicted ego status.
+  predicted ego status. The planning refiner (stage 3) also takes L1 on the mode it selects
+  (the plan inference uses), and its classification target is, by the share ``plan_distill``,
+  the baseline head's mode probabilities instead of the best mode (distillation: mode scores
+  re-learnt from the refiner's scenes did not carry to new ones; checkpoints/README.md).
 - Forecasting (world model): agents supervised by track identity, map elements by matched
   polylines (targets aligned to the slots by ``data.frame_record``): focal loss on the
   confidence of every occupied slot, weighted L1 on the matched anchors, the Chamfer
@@ -43,6 +46,8 @@ class LossWeights:
     motion_cls: float = 0.5
     plan_reg: float = 1.0
     plan_cls: float = 0.5
+    plan_selected_reg: float = 0.5  # stage 3: L1 on the planning refiner's selected mode
+    plan_distill: float = 1.0  # stage 3: share of the baseline head's scores in the classification target
     plan_status: float = 0.5
     agent_reg: float = 1.0
     agent_cls: float = 2.0
@@ -98,11 +103,33 @@ def command_plans(plan: torch.Tensor, score: torch.Tensor, command: torch.Tensor
     return plan[b, command], score[b, command]
 
 
-def plan_loss(plan, plan_score, command, ego_future, ego_future_mask):
-    """Plans ``[B, C, Kp, P, 2]``: winner-take-all over the modes of the ground-truth command."""
+def plan_loss(plan, plan_score, command, ego_future, ego_future_mask, teacher=None, share: float = 0.0):
+    """Plans ``[B, C, Kp, P, 2]``: winner-take-all over the modes of the ground-truth command.
+
+    ``teacher [B, C, Kp]`` (the baseline head's scores, for the planning refiner): the
+    classification target is ``share`` of the teacher's probabilities of the command's modes
+    plus ``1 - share`` of the best mode (cross-entropy to that mixture).
+    """
     trajs, probs = command_plans(plan, plan_score, command)
     reg, cls, _ = winner_take_all(trajs, probs, ego_future, ego_future_mask)
+    if teacher is not None and share > 0:
+        _, target = command_plans(plan, teacher.detach(), command)
+        rows = ego_future_mask.any(-1).to(probs.dtype)
+        soft = -(target * torch.log(probs.clamp_min(_P_EPS))).sum(-1)  # [B]
+        cls = (1 - share) * cls + share * _mean((soft * rows).sum(), rows.sum())
     return reg, cls
+
+
+def selected_plan(plan: torch.Tensor, plan_score: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+    """The plan inference uses ``[B, P, 2]``: the most likely mode of the given command."""
+    trajs, probs = command_plans(plan, plan_score, command)
+    return trajs[torch.arange(trajs.shape[0]), probs.detach().argmax(-1)]
+
+
+def trajectory_l1(traj: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """L1 of trajectories ``[B, P, 2]`` against ``target`` over the valid steps ``mask [B, P]``."""
+    m = mask.to(traj.dtype)
+    return _mean(((traj - target).abs().sum(-1) * m).sum(), m.sum())
 
 
 def status_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
