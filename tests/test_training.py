@@ -344,6 +344,14 @@ def test_each_refiner_keeps_the_weights_of_its_own_best_validated_step(cache, tm
         part.run(until=tc.steps[0] + step)
         got, want = stages[n].state_dict(), part.stages[n].state_dict()
         assert all(torch.equal(got[k], want[k]) for k in got), n
+    # stopped at stage 3's start and resumed: the warm start is validated once, the same steps are kept
+    part = Trainer(tc, tmp_path / "r.safetensors", threads=1, progress=False)
+    assert part.run(until=tc.steps[0]) is None
+    resumed = Trainer.resume(part.state_path, tmp_path / "r.safetensors", threads=1, progress=False)
+    resumed.run()
+    again = [v for v in resumed.val_history if v["stage"] == 3]
+    assert [v["step"] for v in again] == [v["step"] for v in vals]
+    assert again[-1]["selected_steps"] == chosen
 
 
 def test_the_default_refiner_scenes_leave_out_the_baseline_heads_sumo_and_nuscenes_scenes():
