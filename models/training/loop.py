@@ -15,8 +15,8 @@ Stages (each with its own AdamW, warm-up and cosine decay, gradient clipping):
    joins them at inference), the planning loss (the mode scores distilled from the baseline
    head's, ``LossWeights.plan_distill``), L1 and the Safety-Critical Loss on the selected plan
    (the one inference uses). They may train on their own scenes (``TrainConfig.refiner_data``):
-   a refiner learns to correct the baseline head's errors, and on the scenes that head was trained on those errors are
-   smaller than on new ones (stacking on held-out data).
+   a refiner learns to correct the baseline head's errors, and on the scenes that head was
+   trained on those errors are smaller than on new ones (stacking on held-out data).
 
 **History.** Training streams scenes the way inference does (Sparse4D/SparseDrive's
 streaming training): every batch row is a *stream* that walks one sequence keyframe by
