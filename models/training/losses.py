@@ -82,7 +82,7 @@ def winner_take_all(trajs: torch.Tensor, probs: torch.Tensor, target: torch.Tens
     rows = (steps > 0).to(trajs.dtype)
     if row_weight is not None:
         m, rows = m * row_weight[..., None], rows * row_weight
-    reg = _mean(((best_traj - target).abs().sum(-1) * m).sum(), m.sum())
+    reg = trajectory_l1(best_traj, target, m)
     p_best = torch.gather(probs, -1, best[..., None])[..., 0]
     cls = _mean((-torch.log(p_best.clamp_min(_P_EPS)) * rows).sum(), rows.sum())
     return reg, cls, best
@@ -127,7 +127,8 @@ def selected_plan(plan: torch.Tensor, plan_score: torch.Tensor, command: torch.T
 
 
 def trajectory_l1(traj: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """L1 of trajectories ``[B, P, 2]`` against ``target`` over the valid steps ``mask [B, P]``."""
+    """L1 of trajectories ``[..., T, 2]`` against ``target``, the mean over the valid steps
+    ``mask [..., T]`` (boolean, or a weight per step)."""
     m = mask.to(traj.dtype)
     return _mean(((traj - target).abs().sum(-1) * m).sum(), m.sum())
 
