@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from sparseworld.runtime.config import ModelConfig
 from sparseworld.runtime.contracts import CONTRACTS, StageContract
@@ -133,7 +134,8 @@ class MotionRefiner(Stage):
 
 
 class PlanningRefiner(Stage):
-    """The ego feature cross-attends the future instance features, then the planning head."""
+    """The ego feature cross-attends the future instance features (layer-normalised with
+    ``ModelConfig.plan_memory_norm``), then the planning head."""
 
     name = "planning_refiner"
 
@@ -150,6 +152,8 @@ class PlanningRefiner(Stage):
     def forward(self, ego_feature, ego_status, command, future_feature, future_mask, future_pose):
         b, f, n, d = future_feature.shape
         keys = future_feature.reshape(b, f * n, d)
+        if self.cfg.plan_memory_norm:
+            keys = F.layer_norm(keys, (d,))
         frame_pos = self.step_embed + self.pose_embed(future_pose)  # [B, f, D]
         key_pos = frame_pos[:, :, None].expand(-1, -1, n, -1).reshape(b, f * n, d)
         keep = future_mask.reshape(b, f * n)

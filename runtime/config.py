@@ -51,6 +51,12 @@ class ModelConfig:
     # the motion refiner's modes include each agent's own forecast of the rollout (continued at
     # its last step's displacement), in place of its least likely mode (README, Evaluation)
     forecast_mode: bool = True
+    # the planning refiner layer-normalises the future instance features it attends (keys and
+    # values): the world model's features are 30-250x the ego feature's norm, so that its
+    # zero-initialised residual, once trained, swamped the ego feature (checkpoints/README.md);
+    # off in checkpoints made before it existed and in `small`, the shipped file's recipe (trained
+    # without it), until a file trained with it meets every target
+    plan_memory_norm: bool = False
 
     def __post_init__(self):
         if self.embed_dims % self.num_heads:
@@ -93,7 +99,7 @@ CONFIGS = {
     # tests and CI: a forward pass in well under a second on CPU
     "tiny": ModelConfig(name="tiny", embed_dims=32, num_heads=2, ffn_dims=64, num_agents=64, num_map=16,
                         cache_frames=2, future_steps=2, planner_layers=1, decoder_layers=2, refiner_layers=1,
-                        topk_agents=8, topk_map=4, fourier_bands=4),
+                        topk_agents=8, topk_map=4, fourier_bands=4, plan_memory_norm=True),
     # the model we train on this CPU and ship
     "small": ModelConfig(name="small", embed_dims=128, num_heads=4, ffn_dims=256, num_agents=256, num_map=64,
                          cache_frames=4, future_steps=4, planner_layers=2, decoder_layers=2, refiner_layers=1,
@@ -101,7 +107,7 @@ CONFIGS = {
     # SparseWorld on SparseDrive-S: what the benchmarks measure
     "paper": ModelConfig(name="paper", embed_dims=256, num_heads=8, ffn_dims=1024, num_agents=900, num_map=100,
                          cache_frames=4, future_steps=4, planner_layers=3, decoder_layers=3, refiner_layers=1,
-                         topk_agents=50, topk_map=10, fourier_bands=8),
+                         topk_agents=50, topk_map=10, fourier_bands=8, plan_memory_norm=True),
 }
 
 

@@ -246,6 +246,31 @@ def test_map_refine_switch(map_refine):
     assert torch.equal(out["next_map_anchor"], gia) == (not map_refine)
 
 
+@pytest.mark.parametrize("norm", [False, True])
+def test_plan_memory_norm_makes_the_planning_refiner_blind_to_the_future_features_scale(norm):
+    # on: the future instance features are layer-normalised before the cross-attention, so scaling
+    # them (the world model's features run 30-250x the ego feature's norm) changes nothing
+    from dataclasses import replace
+    cfg = replace(get_config("tiny"), plan_memory_norm=norm)
+    refiner = build_stages(cfg)["planning_refiner"]
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for prm in refiner.parameters():
+            prm.normal_(0.0, 0.2)
+    feeds = example_inputs("planning_refiner", cfg)
+    scaled = {**feeds, "future_feature": feeds["future_feature"] * 50.0}
+    with torch.no_grad():
+        got, want = (refiner(*f.values())[0] for f in (scaled, feeds))
+    assert torch.allclose(got, want, atol=1e-4, rtol=1e-4) == norm
+
+
+def test_a_config_from_before_plan_memory_norm_reads_as_without_it():
+    # checkpoints made before the switch keep the graph they were trained with
+    from sparseworld.runtime.config import ModelConfig
+    old = {k: v for k, v in get_config("tiny").to_dict().items() if k != "plan_memory_norm"}
+    assert get_config("tiny").plan_memory_norm and not ModelConfig.from_dict(old).plan_memory_norm
+
+
 def test_analytic_flops_match_the_flop_counter():
     from torch.nn.attention import SDPBackend, sdpa_kernel
     from torch.utils.flop_counter import FlopCounterMode

@@ -283,11 +283,6 @@ def test_stages_trained_one_run_each_give_the_run_of_all_three_and_seeds_are_per
     old = json.loads(_config(cache).to_json())
     old["seed"] = 3
     assert TrainConfig.from_json(json.dumps(old)).seed == (3, 3, 3)
-    # a record from before stage 3's selected-plan L1 and score distillation trained without them
-    for k in ("plan_selected_reg", "plan_distill"):
-        del old["weights"][k]
-    w = TrainConfig.from_json(json.dumps(old)).weights
-    assert (w.plan_selected_reg, w.plan_distill) == (0.0, 0.0) and L.LossWeights().plan_distill == 1.0
 
 
 def test_frozen_parameters_keep_the_values_their_stage_starts_them_with(cache, tmp_path):

@@ -12,11 +12,12 @@ Stages (each with its own AdamW, warm-up and cosine decay, gradient clipping):
    futures seen from its predicted ego frame.
 3. **refiners** (``motion_refiner`` + ``planning_refiner``), the world model frozen: the
    motion loss (on the refiner's learned modes alone, ``learned_only=True``: the forecast mode
-   joins them at inference), the planning loss (the mode scores distilled from the baseline
-   head's, ``LossWeights.plan_distill``), L1 and the Safety-Critical Loss on the selected plan
-   (the one inference uses). They may train on their own scenes (``TrainConfig.refiner_data``):
-   a refiner learns to correct the baseline head's errors, and on the scenes that head was
-   trained on those errors are smaller than on new ones (stacking on held-out data).
+   joins them at inference), the planning loss (optionally with the mode scores distilled from
+   the baseline head's, ``LossWeights.plan_distill``, and L1 on the selected plan), and the
+   Safety-Critical Loss on the selected plan (the one inference uses). They may train on their
+   own scenes (``TrainConfig.refiner_data``): a refiner learns to correct the baseline head's
+   errors, and on the scenes that head was trained on those errors are smaller than on new
+   ones (stacking on held-out data).
 
 **History.** Training streams scenes the way inference does (Sparse4D/SparseDrive's
 streaming training): every batch row is a *stream* that walks one sequence keyframe by
@@ -119,8 +120,7 @@ class TrainConfig:
     @classmethod
     def from_json(cls, text: str) -> "TrainConfig":
         d = json.loads(text)
-        # stage 3's selected-plan L1 and score distillation: absent in records before they existed (not used then)
-        d["weights"] = L.LossWeights(**{"plan_selected_reg": 0.0, "plan_distill": 0.0, **d["weights"]})
+        d["weights"] = L.LossWeights(**d["weights"])  # a weight newer than the record: its default, the term off
         for k in ("data", "val", "stages", "steps", "batch", "lr", "oracle_offsets"):
             d[k] = tuple(d[k])
         d["refiner_data"] = tuple(d.get("refiner_data", ()))  # absent in records before it existed

@@ -4,10 +4,11 @@
   one with the smallest mean displacement over the valid future steps; L1 on that mode's
   trajectory and cross-entropy of the mode probabilities towards it.
 - Planning: the same over the plan modes of the ground-truth command only, plus L1 on the
-  predicted ego status. The planning refiner (stage 3) also takes L1 on the mode it selects
-  (the plan inference uses), and its classification target is, by the share ``plan_distill``,
-  the baseline head's mode probabilities instead of the best mode (distillation: mode scores
-  re-learnt from the refiner's scenes did not carry to new ones; checkpoints/README.md).
+  predicted ego status. Options of the planning refiner (stage 3; off by default): L1 on the
+  mode it selects (the plan inference uses, ``plan_selected_reg``), and a classification
+  target that is, by the share ``plan_distill``, the baseline head's mode probabilities
+  instead of the best mode (distillation). With them its refined plan collided more on
+  nuScenes than without (checkpoints/README.md, run28 against run32).
 - Forecasting (world model): agents supervised by track identity, map elements by matched
   polylines (targets aligned to the slots by ``data.frame_record``): focal loss on the
   confidence of every occupied slot, weighted L1 on the matched anchors, the Chamfer
@@ -46,8 +47,8 @@ class LossWeights:
     motion_cls: float = 0.5
     plan_reg: float = 1.0
     plan_cls: float = 0.5
-    plan_selected_reg: float = 0.5  # stage 3: L1 on the planning refiner's selected mode
-    plan_distill: float = 1.0  # stage 3: share of the baseline head's scores in the classification target
+    plan_selected_reg: float = 0.0  # stage 3: L1 on the planning refiner's selected mode
+    plan_distill: float = 0.0  # stage 3: share of the baseline head's scores in the classification target
     plan_status: float = 0.5
     agent_reg: float = 1.0
     agent_cls: float = 2.0
