@@ -224,17 +224,23 @@ def test_untrained_heads_start_from_their_priors():
     torch.testing.assert_close(head["motion"][0], _prior_motion(motion_head.anchors, head_in["agent_anchor"][0]))
 
 
+def _random_stage(name: str, **switches):
+    """The tiny config with ``switches`` set, and its stage ``name`` with random weights."""
+    from dataclasses import replace
+    cfg = replace(get_config("tiny"), **switches)
+    stage = build_stages(cfg)[name]
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for prm in stage.parameters():
+            prm.normal_(0.0, 0.2)
+    return cfg, stage
+
+
 @pytest.mark.parametrize("map_refine", [False, True])
 def test_map_refine_switch(map_refine):
     # off: the forecast map is Global Instance Alignment's whatever the decoder's weights; on:
     # trained (here: random) weights move it
-    from dataclasses import replace
-    cfg = replace(get_config("tiny"), map_refine=map_refine)
-    step = build_stages(cfg)["dreamer_step"]
-    torch.manual_seed(0)
-    with torch.no_grad():
-        for prm in step.parameters():
-            prm.normal_(0.0, 0.2)
+    cfg, step = _random_stage("dreamer_step", map_refine=map_refine)
     feeds = example_inputs("dreamer_step", cfg)
     with torch.no_grad():
         out = dict(zip(CONTRACTS["dreamer_step"].output_names, step(*feeds.values())))
@@ -250,13 +256,7 @@ def test_map_refine_switch(map_refine):
 def test_plan_memory_norm_makes_the_planning_refiner_blind_to_the_future_features_scale(norm):
     # on: the future instance features are layer-normalised before the cross-attention, so scaling
     # them (the world model's features run 30-250x the ego feature's norm) changes nothing
-    from dataclasses import replace
-    cfg = replace(get_config("tiny"), plan_memory_norm=norm)
-    refiner = build_stages(cfg)["planning_refiner"]
-    torch.manual_seed(0)
-    with torch.no_grad():
-        for prm in refiner.parameters():
-            prm.normal_(0.0, 0.2)
+    cfg, refiner = _random_stage("planning_refiner", plan_memory_norm=norm)
     feeds = example_inputs("planning_refiner", cfg)
     scaled = {**feeds, "future_feature": feeds["future_feature"] * 50.0}
     with torch.no_grad():
