@@ -369,12 +369,7 @@ def test_forecast_mode_takes_the_least_likely_mode_of_known_agents():
     from sparseworld.models.layers import zero_init
     from sparseworld.models.planner import forecast_trajectory
     from sparseworld.runtime.spec import ANCHOR_XY
-    cfg = get_config("tiny")
-    torch.manual_seed(0)
-    on = build_stages(cfg)["motion_refiner"]
-    with torch.no_grad():
-        for prm in on.parameters():
-            prm.normal_(0.0, 0.2)
+    cfg, on = _random_stage("motion_refiner")
     off = STAGE_CLASSES["motion_refiner"](replace(cfg, forecast_mode=False))
     off.load_state_dict(on.state_dict())
     feeds = example_inputs("motion_refiner", cfg, seed=1)

@@ -153,3 +153,49 @@ def test_the_loss_pushes_the_plan_away_from_the_agent():
         moved = traj - 0.1 * traj.grad
     after = T.safety_critical_loss(T.sav_vectors(moved, EGO_SIZE, OFFSET, _t(boxes), mask, THETA))
     assert after < loss
+
+
+def test_leaving_out_far_agents_changes_no_sav_nor_gradient(monkeypatch):
+    """``near_agents`` prunes only agents that cannot come within theta: a bus whose centre lies far
+    ahead but whose rear is 0.2 m from the ego's front stays (its own length counts)."""
+    rng = np.random.default_rng(3)
+    cases = [_random_case(rng, k=12) for _ in range(16)]
+    traj, boxes, mask = (np.stack([c[i] for c in cases]) for i in range(3))
+    boxes[:, :, -4:, 0:2] += 60.0  # four agents far from every step of every plan
+    ego = S.ego_boxes(traj[0], EGO_SIZE, OFFSET)[0]  # x, y, yaw, length, width at step 1
+    ahead = ego[3] / 2 + 0.2 + 8.0
+    boxes[0, 0, 0] = [ego[0] + ahead * math.cos(ego[2]), ego[1] + ahead * math.sin(ego[2]), ego[2], 16.0, 2.5]
+    boxes[0, 0, 1:, 0:2] += 60.0  # the bus alone near the first step of the first plan
+    mask[0, 0, 0] = True
+
+    def savs_and_gradient():
+        t = _t(traj).requires_grad_(True)
+        v = T.sav_vectors(t, EGO_SIZE, OFFSET, _t(boxes), torch.as_tensor(mask), THETA)
+        T.safety_critical_loss(v).sum().backward()
+        return v.detach(), t.grad
+
+    centre = _t(np.stack([S.ego_boxes(p, EGO_SIZE, OFFSET)[:, :2] for p in traj]))
+    kept, _ = T.near_agents(centre, _t(EGO_SIZE), _t(boxes), torch.as_tensor(mask), THETA)
+    assert kept.shape[-2] <= 8  # the far four are gone for every plan
+    v, g = savs_and_gradient()
+    np.testing.assert_allclose(v[0, 0].numpy(), -0.3 * np.array([math.cos(ego[2]), math.sin(ego[2])]),
+                               atol=1e-9)  # the bus pushes the ego back by theta - 0.2
+    monkeypatch.setattr(T, "near_agents", lambda c, s, b, m, theta: (b, m))  # no pruning
+    v0, g0 = savs_and_gradient()
+    torch.testing.assert_close(v, v0, atol=1e-12, rtol=0)
+    torch.testing.assert_close(g, g0, atol=1e-12, rtol=0)
+
+
+def test_every_modes_cost_is_its_scl_under_the_worse_of_two_forecasts():
+    """``mode_costs`` (stage 3: the SCL of each plan mode) against the runtime twin, mode by mode."""
+    rng = np.random.default_rng(5)
+    cases = [[_random_case(rng) for _ in range(3)] for _ in range(4)]  # 4 rows x 3 modes
+    traj = np.stack([[m[0] for m in row] for row in cases])  # [4, 3, 6, 2]
+    forecasts = [np.stack([row[0][1] for row in cases]), np.stack([row[1][1] for row in cases])]  # [4, 6, 10, 5]
+    mask = np.stack([row[2][2] for row in cases])  # [4, 6, 10]
+    got = T.mode_costs(_t(traj), _t(np.tile(EGO_SIZE, (4, 1))), _t(np.full(4, OFFSET)),
+                       tuple(_t(f) for f in forecasts), torch.as_tensor(mask), THETA).numpy()
+    per = np.array([[[S.scl(S.sav_vectors(traj[b, k], EGO_SIZE, OFFSET, f[b], mask[b], THETA)) for k in range(3)]
+                     for b in range(4)] for f in forecasts])  # [2 forecasts, 4, 3]
+    assert (per.max(0) > 0).sum() >= 6 and (per[0] > per[1]).any() and (per[1] > per[0]).any()  # both forecasts lead
+    np.testing.assert_allclose(got, per.max(0), atol=1e-4)

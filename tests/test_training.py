@@ -323,6 +323,28 @@ def test_the_refiners_train_on_their_own_scenes(cache, tmp_path):
                 tmp_path / "v.safetensors", threads=1, progress=False)
 
 
+@pytest.mark.parametrize("safety", [0.0, 2.0])
+def test_the_mode_safety_term_enters_the_stage_3_objective_and_its_model_selection(cache, tmp_path, safety):
+    """``plan_safety_cls``: weighted, it is logged, counted in the loss and in the planning
+    refiner's selection; unweighted, it is not computed at all."""
+    from sparseworld.models.training.loop import SELECTED_ON, selection_loss
+    w = L.LossWeights(plan_safety_cls=safety)
+    tc = _config(cache, data=(f"{NUSCENES_0061}@0",), stages=(1, 3), steps=(1, 1, 2), val=(str(NGSIM_SCENE),),
+                 val_every=1, weights=w)
+    t = Trainer(tc, tmp_path / "m.safetensors", threads=1, progress=False)
+    t.run()
+    logs = [h for h in t.history if h["stage"] == 3]
+    vals = [v for v in t.val_history if v["stage"] == 3]
+    assert all(("plan_safety_cls" in r) == bool(safety) for r in logs + vals)
+    terms = ("motion_reg", "motion_cls", "plan_reg", "plan_cls", "plan_status", "plan_selected_reg", "scl",
+             "plan_safety_cls")
+    for h in logs + vals:  # the stage's loss is its weighted terms, the safety term among them
+        assert h["loss"] == pytest.approx(sum(getattr(w, k) * h.get(k, 0.0) for k in terms), rel=1e-5)
+        assert sum(selection_loss(n, h, w) for n in SELECTED_ON) == pytest.approx(h["loss"], rel=1e-5)
+    if safety:
+        assert min(h["plan_safety_cls"] for h in logs) > 0  # the streams' scenes have agents near some mode
+
+
 def test_each_refiner_keeps_the_weights_of_its_own_best_validated_step(cache, tmp_path):
     from sparseworld.models.training.loop import SELECTED_ON, selection_loss
     tc = _config(cache, data=(f"{NUSCENES_0061}@0",), stages=(1, 3), steps=(2, 1, 6),

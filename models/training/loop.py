@@ -51,6 +51,7 @@ import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -77,14 +78,15 @@ from . import schedule
 from .anchors import fit_anchors, set_anchors
 from .data import INPUT_FIELDS, DataConfig, SequenceKey, SequenceStore, collate, discover, length, record_at, \
     sequence_keys
-from .scl import DEFAULT_THETA, forecast_boxes, motion_boxes, safety_critical_loss, sav_vectors
+from .scl import DEFAULT_THETA, forecast_boxes, mode_costs, motion_boxes
 
 STATE_FORMAT = "sparseworld-train-state-3"  # 2: the memory queues keep map centroids; 3: a best step per module
 STAGE_NAMES = {1: "baseline", 2: "world", 3: "refiners"}
 TRAINED = {1: ("baseline_head",), 2: ("dreamer_step", "future_planner"), 3: ("motion_refiner", "planning_refiner")}
 # the validation losses (LossWeights fields) that select a module on its own; the others: the stage's total
 SELECTED_ON = {"motion_refiner": ("motion_reg", "motion_cls"),
-               "planning_refiner": ("plan_reg", "plan_cls", "plan_selected_reg", "plan_status", "scl")}
+               "planning_refiner": ("plan_reg", "plan_cls", "plan_selected_reg", "plan_status", "scl",
+                                       "plan_safety_cls")}
 SCL_MIN_SCORE = 0.3  # agents below this confidence are not obstacles of the Safety-Critical Loss
 STATUS_TARGET = [EGO_STATUS_FIELDS.index(f) for f in PLAN_STATUS_FIELDS]  # the ego status fields plans predict
 
@@ -458,23 +460,31 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
     loss = motion_plan_losses(motion, plan, batch, w, logs, teacher=base["plan_score"])
     selected = L.selected_plan(plan["plan"], plan["plan_score"], batch["command"])  # [B, P, 2]
     logs["plan_selected_reg"] = L.trajectory_l1(selected, batch["ego_future"], batch["ego_future_mask"])
+    loss = loss + w.plan_selected_reg * logs["plan_selected_reg"]
     # obstacles: the current agents along the world model's forecast and along the baseline's best motion
     # mode (as Adaptive Trajectory Selection does); each plan keeps the worse of the two
     obstacle = (batch["agent_mask"] & (batch["agent_score"] >= SCL_MIN_SCORE))[:, None].expand(-1, cfg.plan_steps, -1)
-    per_forecast = []
-    for boxes in (forecast_boxes(batch["agent_anchor"], ctx["future_agent_anchor"], cfg.plan_steps, cfg.dt),
-                  motion_boxes(base["motion"], base["motion_score"], batch["agent_anchor"], cfg.plan_steps)):
-        sav = sav_vectors(selected, batch["ego_size"], batch["center_offset"], boxes.detach(), obstacle, tc.theta)
-        per_forecast.append(safety_critical_loss(sav))
-    logs["scl"] = torch.stack(per_forecast).amax(0).mean()
-    return loss + w.plan_selected_reg * logs["plan_selected_reg"] + w.scl * logs["scl"]
+    forecasts = (forecast_boxes(batch["agent_anchor"], ctx["future_agent_anchor"], cfg.plan_steps, cfg.dt),
+                 motion_boxes(base["motion"], base["motion_score"], batch["agent_anchor"], cfg.plan_steps))
+    cost_of = partial(mode_costs, ego_size=batch["ego_size"], center_offset=batch["center_offset"],
+                      forecasts=forecasts, agent_mask=obstacle, theta=tc.theta)
+    if w.plan_safety_cls:  # every mode's SCL, the selected one's with its gradient
+        trajs, probs = L.command_plans(plan["plan"], plan["plan_score"], batch["command"])  # [B, Kp, P, 2], [B, Kp]
+        cost = cost_of(trajs)  # [B, Kp]
+        logs["scl"] = cost.gather(1, probs.detach().argmax(-1, keepdim=True)).mean()
+        # the scores learn the cost: the expected SCL under the command's mode probabilities (cost detached)
+        logs["plan_safety_cls"] = (probs * cost.detach()).sum(-1).mean()
+        loss = loss + w.plan_safety_cls * logs["plan_safety_cls"]
+    else:
+        logs["scl"] = cost_of(selected[:, None]).mean()
+    return loss + w.scl * logs["scl"]
 
 
 def selection_loss(name: str, res: dict[str, float], w: L.LossWeights) -> float:
     """The validation loss that selects module ``name``'s weights (``SELECTED_ON``), from the
     validation means ``res``."""
     terms = SELECTED_ON.get(name)
-    return res["loss"] if terms is None else sum(getattr(w, k) * res[k] for k in terms)
+    return res["loss"] if terms is None else sum(getattr(w, k) * res[k] for k in terms if getattr(w, k))
 
 
 def motion_plan_losses(motion: dict, plan: dict, batch: dict, w: L.LossWeights, logs: dict,

@@ -8,7 +8,10 @@
   mode it selects (the plan inference uses, ``plan_selected_reg``), and a classification
   target that is, by the share ``plan_distill``, the baseline head's mode probabilities
   instead of the best mode (distillation). With them its refined plan collided more on
-  nuScenes than without (checkpoints/README.md, run28 against run32).
+  nuScenes than without (checkpoints/README.md, run28 against run32). A third option,
+  ``plan_safety_cls`` (``loop.refiner_losses``), teaches the mode scores the safety cost:
+  the expected SCL of the command's modes under their probabilities (the SCL itself only
+  moves the selected mode's trajectory, never which mode is selected).
 - Forecasting (world model): agents supervised by track identity, map elements by matched
   polylines (targets aligned to the slots by ``data.frame_record``): focal loss on the
   confidence of every occupied slot, weighted L1 on the matched anchors, the Chamfer
@@ -57,6 +60,7 @@ class LossWeights:
     future_plan_reg: float = 0.5
     future_plan_cls: float = 0.25
     scl: float = 0.3
+    plan_safety_cls: float = 0.0  # stage 3: the planning refiner's expected SCL over its command's modes
     motion_pedestrian: float = 1.0  # weight of a pedestrian's rows in the motion losses (others 1)
 
 

@@ -30,6 +30,7 @@ from sparseworld.runtime.spec import ANCHOR_COS, ANCHOR_LOG_SIZE, ANCHOR_SIN, AN
 from sparseworld.runtime.safety import THETA as DEFAULT_THETA  # m: the safety margin
 
 _EPS = 1e-12
+_NEAR_SLACK = 1e-3  # m: rounding room of the pruning bound in near_agents
 
 
 def trajectory_headings(traj: torch.Tensor, start: torch.Tensor | None = None,
@@ -128,6 +129,7 @@ def sav_vectors(ego_xy: torch.Tensor, ego_size, center_offset, agent_boxes: torc
     yaw = plan_headings(ego_xy)  # [..., P]
     heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
     centre = ego_xy + offset[..., None, None] * heading  # [..., P, 2]
+    agent_boxes, agent_mask = near_agents(centre, size, agent_boxes, agent_mask, theta)
     ego = box_corners(centre, yaw, size[..., None, 0].expand_as(yaw), size[..., None, 1].expand_as(yaw))
     k = agent_boxes.shape[-2]
     ego = ego[..., None, :, :].expand(*ego.shape[:-2], k, 4, 2)  # [..., P, K, 4, 2]
@@ -136,6 +138,28 @@ def sav_vectors(ego_xy: torch.Tensor, ego_size, center_offset, agent_boxes: torc
     active = agent_mask & (d < theta)
     push = torch.where(active, theta - d, torch.zeros_like(d))
     return (push[..., None] * n).sum(-2)
+
+
+def near_agents(centre: torch.Tensor, ego_size: torch.Tensor, agent_boxes: torch.Tensor, agent_mask: torch.Tensor,
+                theta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The agents that may come within ``theta`` of the ego at some step: boxes ``[..., P, N, 5]`` and
+    mask ``[..., P, N]`` (N <= K, the same N for every trajectory). An agent is left out only where
+    at every step its centre is farther from the ego box's than ``theta`` plus both boxes'
+    circumradii, so its push is zero there: the SAVs and their gradients are unchanged.
+    ``centre [..., P, 2]``: the ego box centres; ``ego_size [..., 2]``."""
+    agent_mask = agent_mask.expand(agent_boxes.shape[:-1])
+    with torch.no_grad():
+        reach = 0.5 * torch.linalg.vector_norm(ego_size, dim=-1)[..., None, None] + theta + _NEAR_SLACK
+        agent_reach = 0.5 * torch.linalg.vector_norm(agent_boxes[..., 3:5], dim=-1)  # [..., P, K]
+        gap = torch.linalg.vector_norm(agent_boxes[..., 0:2] - centre[..., None, :], dim=-1)  # [..., P, K]
+        near = (agent_mask & (gap < reach + agent_reach)).any(-2)  # [..., K]
+        n = max(int(near.sum(-1).max()), 1)
+        order = torch.sort((~near).to(torch.uint8), dim=-1, stable=True).indices[..., :n]  # the near ones first
+        keep = torch.gather(near, -1, order)  # [..., N]
+    p = agent_boxes.shape[-3]
+    index = order[..., None, :].expand(*order.shape[:-1], p, n)  # [..., P, N]
+    boxes = torch.gather(agent_boxes, -2, index[..., None].expand(*index.shape, agent_boxes.shape[-1]))
+    return boxes, torch.gather(agent_mask, -1, index) & keep[..., None, :]
 
 
 def safety_critical_loss(vectors: torch.Tensor) -> torch.Tensor:
@@ -181,3 +205,18 @@ def motion_boxes(motion: torch.Tensor, motion_score: torch.Tensor, anchor: torch
     yaw = trajectory_headings(path, anchor[..., ANCHOR_XY], heading)  # [B, A, P]
     size = torch.exp(anchor[..., None, ANCHOR_LOG_SIZE][..., :2]).expand(*path.shape[:-1], 2)  # [B, A, P, 2]
     return torch.cat([path, yaw[..., None], size], -1).transpose(1, 2)
+
+
+def mode_costs(trajs: torch.Tensor, ego_size: torch.Tensor, center_offset: torch.Tensor,
+               forecasts: tuple[torch.Tensor, ...], agent_mask: torch.Tensor,
+               theta: float = DEFAULT_THETA) -> torch.Tensor:
+    """L_scl ``[B, K]`` of every mode of plans ``trajs [B, K, P, 2]``, the worse over the obstacle
+    ``forecasts`` (each ``[B, P, A, 5]``, detached here; ``agent_mask [B, P, A]``); ``ego_size [B, 2]``,
+    ``center_offset [B]``."""
+    k = trajs.shape[1]
+    mask = agent_mask[:, None].expand(-1, k, -1, -1)
+    return torch.stack([
+        safety_critical_loss(sav_vectors(trajs, ego_size[:, None], center_offset[:, None],
+                                         boxes.detach()[:, None].expand(-1, k, -1, -1, -1), mask, theta))
+        for boxes in forecasts]).amax(0)
+
