@@ -219,4 +219,3 @@ def mode_costs(trajs: torch.Tensor, ego_size: torch.Tensor, center_offset: torch
         safety_critical_loss(sav_vectors(trajs, ego_size[:, None], center_offset[:, None],
                                          boxes.detach()[:, None].expand(-1, k, -1, -1, -1), mask, theta))
         for boxes in forecasts]).amax(0)
-
