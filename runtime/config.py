@@ -103,7 +103,8 @@ CONFIGS = {
     # the model we train on this CPU and ship
     "small": ModelConfig(name="small", embed_dims=128, num_heads=4, ffn_dims=256, num_agents=256, num_map=64,
                          cache_frames=4, future_steps=4, planner_layers=2, decoder_layers=2, refiner_layers=1,
-                         topk_agents=50, topk_map=10, fourier_bands=6, map_refine=False),
+                         topk_agents=50, topk_map=10, fourier_bands=6, map_refine=False,
+                         plan_memory_norm=True),
     # SparseWorld on SparseDrive-S: what the benchmarks measure
     "paper": ModelConfig(name="paper", embed_dims=256, num_heads=8, ffn_dims=1024, num_agents=900, num_map=100,
                          cache_frames=4, future_steps=4, planner_layers=3, decoder_layers=3, refiner_layers=1,

@@ -283,6 +283,9 @@ def test_stages_trained_one_run_each_give_the_run_of_all_three_and_seeds_are_per
     old = json.loads(_config(cache).to_json())
     old["seed"] = 3
     assert TrainConfig.from_json(json.dumps(old)).seed == (3, 3, 3)
+    # a record from before the expected-SCL term trained without it, though the default now has it
+    del old["weights"]["plan_safety_cls"]
+    assert TrainConfig.from_json(json.dumps(old)).weights.plan_safety_cls == 0.0 < L.LossWeights().plan_safety_cls
 
 
 def test_frozen_parameters_keep_the_values_their_stage_starts_them_with(cache, tmp_path):

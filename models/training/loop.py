@@ -122,7 +122,8 @@ class TrainConfig:
     @classmethod
     def from_json(cls, text: str) -> "TrainConfig":
         d = json.loads(text)
-        d["weights"] = L.LossWeights(**d["weights"])  # a weight newer than the record: its default, the term off
+        # a weight newer than the record: the term off (its default, but plan_safety_cls's default is on)
+        d["weights"] = L.LossWeights(**{"plan_safety_cls": 0.0, **d["weights"]})
         for k in ("data", "val", "stages", "steps", "batch", "lr", "oracle_offsets"):
             d[k] = tuple(d[k])
         d["refiner_data"] = tuple(d.get("refiner_data", ()))  # absent in records before it existed

@@ -60,7 +60,7 @@ class LossWeights:
     future_plan_reg: float = 0.5
     future_plan_cls: float = 0.25
     scl: float = 0.3
-    plan_safety_cls: float = 0.0  # stage 3: the planning refiner's expected SCL over its command's modes
+    plan_safety_cls: float = 5.0  # stage 3: the planning refiner's expected SCL over its command's modes
     motion_pedestrian: float = 1.0  # weight of a pedestrian's rows in the motion losses (others 1)
 
 
