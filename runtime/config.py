@@ -54,8 +54,7 @@ class ModelConfig:
     # the planning refiner layer-normalises the future instance features it attends (keys and
     # values): the world model's features are 30-250x the ego feature's norm, so that its
     # zero-initialised residual, once trained, swamped the ego feature (checkpoints/README.md);
-    # off in checkpoints made before it existed and in `small`, the shipped file's recipe (trained
-    # without it), until a file trained with it meets every target
+    # off in checkpoints made before it existed (on in every preset)
     plan_memory_norm: bool = False
 
     def __post_init__(self):

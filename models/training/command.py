@@ -56,6 +56,7 @@ clipping, into one safetensors checkpoint (weights + config, loads without runni
               map elements by matched polylines (Chamfer), each one's confidence by the
               share of the AP's distance thresholds its forecast meets (quality focal loss)
   3 refiners  motion and planning refiners, world model frozen, plus the Safety-Critical Loss
+              on the selected plan and its expectation over the command's modes
 
 Mode anchors come from k-means over the training trajectories before stage 1. Training
 streams every scene keyframe by keyframe with its own Instance Memory Queue, as inference

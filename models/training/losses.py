@@ -8,8 +8,8 @@
   mode it selects (the plan inference uses, ``plan_selected_reg``), and a classification
   target that is, by the share ``plan_distill``, the baseline head's mode probabilities
   instead of the best mode (distillation). With them its refined plan collided more on
-  nuScenes than without (checkpoints/README.md, run28 against run32). A third option,
-  ``plan_safety_cls`` (``loop.refiner_losses``), teaches the mode scores the safety cost:
+  nuScenes than without (checkpoints/README.md, run28 against run32). A third term, on by
+  default, ``plan_safety_cls`` (``loop.refiner_losses``), teaches the mode scores the safety cost:
   the expected SCL of the command's modes under their probabilities (the SCL itself only
   moves the selected mode's trajectory, never which mode is selected).
 - Forecasting (world model): agents supervised by track identity, map elements by matched

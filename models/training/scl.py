@@ -30,7 +30,7 @@ from sparseworld.runtime.spec import ANCHOR_COS, ANCHOR_LOG_SIZE, ANCHOR_SIN, AN
 from sparseworld.runtime.safety import THETA as DEFAULT_THETA  # m: the safety margin
 
 _EPS = 1e-12
-_NEAR_SLACK = 1e-3  # m: rounding room of the pruning bound in near_agents
+_PRUNE_SLACK = 1e-3  # m: rounding room of the pruning bound in near_agents
 
 
 def trajectory_headings(traj: torch.Tensor, start: torch.Tensor | None = None,
@@ -149,7 +149,7 @@ def near_agents(centre: torch.Tensor, ego_size: torch.Tensor, agent_boxes: torch
     ``centre [..., P, 2]``: the ego box centres; ``ego_size [..., 2]``."""
     agent_mask = agent_mask.expand(agent_boxes.shape[:-1])
     with torch.no_grad():
-        reach = 0.5 * torch.linalg.vector_norm(ego_size, dim=-1)[..., None, None] + theta + _NEAR_SLACK
+        reach = 0.5 * torch.linalg.vector_norm(ego_size, dim=-1)[..., None, None] + theta + _PRUNE_SLACK
         agent_reach = 0.5 * torch.linalg.vector_norm(agent_boxes[..., 3:5], dim=-1)  # [..., P, K]
         gap = torch.linalg.vector_norm(agent_boxes[..., 0:2] - centre[..., None, :], dim=-1)  # [..., P, K]
         near = (agent_mask & (gap < reach + agent_reach)).any(-2)  # [..., K]
