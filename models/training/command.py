@@ -83,9 +83,7 @@ errors, and on scenes it trained on those are smaller than on new ones. Default 
 (model selection: each stage keeps its weights with the lowest validation loss, each
 refiner those with the lowest of its own losses; never trained on): the NGSIM val split.
 
-retrain the shipped model's recipe (about 80-95 minutes on 2 CPU cores by its stages' times;
-it should give the shipped file's stages 1 and 2 bit for bit at --threads 2, not its stage 3,
-which ran at 1 thread: checkpoints/README.md):
+retrain the shipped model (63 minutes on 2 CPU cores, bit for bit: checkpoints/README.md):
   {SUMO_COMMAND}
   {SUMO_REFINERS_COMMAND}
   sparseworld train --config small --out checkpoints/small.safetensors --threads 2
