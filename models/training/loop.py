@@ -122,8 +122,8 @@ class TrainConfig:
     @classmethod
     def from_json(cls, text: str) -> "TrainConfig":
         d = json.loads(text)
-        # a weight newer than the record: the term off (its default, but plan_safety_cls's default is on)
-        d["weights"] = L.LossWeights(**{"plan_safety_cls": 0.0, **d["weights"]})
+        # a weight newer than the record: the term off (its default, or the value that turns it off)
+        d["weights"] = L.LossWeights(**{**L.OFF_IN_OLDER_RECORDS, **d["weights"]})
         for k in ("data", "val", "stages", "steps", "batch", "lr", "oracle_offsets"):
             d[k] = tuple(d[k])
         d["refiner_data"] = tuple(d.get("refiner_data", ()))  # absent in records before it existed
@@ -472,7 +472,7 @@ def refiner_losses(stages, ctx: dict, batch: dict, base: dict, cfg: ModelConfig,
     if w.plan_safety_cls:  # every mode's SCL, the selected one's with its gradient
         trajs, probs = L.command_plans(plan["plan"], plan["plan_score"], batch["command"])  # [B, Kp, P, 2], [B, Kp]
         cost = cost_of(trajs)  # [B, Kp]
-        logs["scl"] = cost.gather(1, probs.detach().argmax(-1, keepdim=True)).mean()
+        logs["scl"] = cost.gather(1, L.selected_mode(probs)[:, None]).mean()
         # the scores learn the cost: the expected SCL under the command's mode probabilities (cost detached)
         logs["plan_safety_cls"] = (probs * cost.detach()).sum(-1).mean()
         loss = loss + w.plan_safety_cls * logs["plan_safety_cls"]

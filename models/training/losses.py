@@ -64,6 +64,11 @@ class LossWeights:
     motion_pedestrian: float = 1.0  # weight of a pedestrian's rows in the motion losses (others 1)
 
 
+# weights whose default is on but that training records written before them lack: those runs
+# trained with these values (the term off)
+OFF_IN_OLDER_RECORDS = {"plan_safety_cls": 0.0}
+
+
 def _mean(total: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     """``total / count``, 0 where nothing counts (a weighted count may be below 1)."""
     return total / torch.where(count > 0, count, 1).to(total.dtype)
@@ -125,10 +130,15 @@ def plan_loss(plan, plan_score, command, ego_future, ego_future_mask, teacher=No
     return reg, cls
 
 
+def selected_mode(probs: torch.Tensor) -> torch.Tensor:
+    """The mode inference selects ``[B]`` from the command's mode probabilities ``[B, Kp]``: the most likely."""
+    return probs.detach().argmax(-1)
+
+
 def selected_plan(plan: torch.Tensor, plan_score: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
-    """The plan inference uses ``[B, P, 2]``: the most likely mode of the given command."""
+    """The plan inference uses ``[B, P, 2]``: the selected mode of the given command."""
     trajs, probs = command_plans(plan, plan_score, command)
-    return trajs[torch.arange(trajs.shape[0]), probs.detach().argmax(-1)]
+    return trajs[torch.arange(trajs.shape[0]), selected_mode(probs)]
 
 
 def trajectory_l1(traj: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
