@@ -83,18 +83,40 @@ def test_matching_goes_by_confidence_and_counts_the_loser_as_false_positive():
     assert ap["0.5"] == ap["1.0"] == pytest.approx(0.2)
 
 
-def test_tied_scores_give_running_mean_errors_not_the_first_match():
-    acc = DetectionAccumulator()
+def test_tp_errors_are_a_running_mean_by_score_and_tied_scores_one_point():
     gt = agent_set(spread(10))
     shift = np.zeros((10, 2))
-    shift[0, 0], shift[1:, 0] = 0.1, 1.0  # every score is 1: the first match is 0.1 m off, the rest 1 m
-    acc.add(agent_set(spread(10) + shift), gt, np.zeros(2))
-    # the running mean (0.1 + (k - 1)) / k after k matches, read along recall 0.11 .. 1.0
+    shift[0, 0], shift[1:, 0] = 0.1, 1.0  # the most confident match is 0.1 m off, the rest 1 m
+    ranked, tied = DetectionAccumulator(), DetectionAccumulator()
+    ranked.add(agent_set(spread(10) + shift, score=1.0 - 0.01 * np.arange(10)), gt, np.zeros(2))
+    tied.add(agent_set(spread(10) + shift), gt, np.zeros(2))  # every score 1
+    # distinct scores (the devkit): the running mean (0.1 + (k - 1)) / k after k matches, read
+    # along recall 0.11 .. 1.0
     k = np.arange(11, 101) / 10
     lo = np.floor(k).astype(int)
     run = (0.1 + np.arange(10)) / np.arange(1, 11)
     expected = np.mean(run[lo - 1] + (k - lo) * (run[np.minimum(lo, 9)] - run[lo - 1]))
-    assert acc.result()["mATE"] == pytest.approx(expected, abs=1e-4)
+    assert ranked.result()["mATE"] == pytest.approx(expected, abs=1e-4)
+    # tied: one operating point, the mean of all ten matches at every recall
+    assert tied.result()["mATE"] == pytest.approx(0.91, abs=1e-6)
+
+
+def test_tied_scores_do_not_make_results_depend_on_the_order_of_frames():
+    """A reference predictor scores every box 1: its AP and errors must not change when the
+    same frames come in another order (a bootstrap resample reorders them)."""
+    gt = agent_set(spread(10))
+    near, far = np.zeros((10, 2)), np.zeros((10, 2))
+    near[:, 0], far[:3, 0], far[3:, 0] = 0.2, 0.6, 5.0  # frame 1: 3 matches at 1 m, 7 false positives
+    det, maps = DetectionAccumulator(), MapAccumulator()
+    for shift in (near, far):
+        det.add(agent_set(spread(10) + shift), gt, np.zeros(2))
+    lines = map_set([straight(-6.0), straight(0.0), straight(6.0)])
+    maps.add(lines, lines)
+    maps.add(map_set([straight(-5.0), straight(3.0), straight(9.0)]), lines)
+    for acc in (det, maps):
+        forward, backward = acc.result(np.array([0, 1])), acc.result(np.array([1, 0]))
+        assert forward == backward and forward == acc.result()
+    assert det.result()["mAP"] < 1.0
 
 
 def test_orientation_and_velocity_errors_enter_nds():
@@ -185,8 +207,12 @@ def test_motion_metrics_of_resampled_frames():
     motion_case(np.zeros((2, 1, MOTION_STEPS, 2)), acc=acc)  # frame 0: exact
     motion_case(np.full((2, 1, MOTION_STEPS, 2), 3.0), acc=acc)  # frame 1: 4.2 m off, misses
     assert len(acc.store) == 2 and acc.result([0, 1]) == acc.result()
-    mr = acc.result()["car"]["MR"]  # a running mean along the recall curve, not the plain share 0.5
-    assert 0.0 < mr < 1.0 and mr != pytest.approx(0.5, abs=1e-3)
+    # every score 1: one operating point, the plain share of misses, whatever the frames' order
+    assert acc.result()["car"]["MR"] == pytest.approx(0.5) and acc.result([1, 0]) == acc.result()
+    ranked = MotionAccumulator()  # the exact frame scored more confidently: a running mean along recall
+    motion_case(np.zeros((2, 1, MOTION_STEPS, 2)), score=np.array([0.9, 0.8]), acc=ranked)
+    motion_case(np.full((2, 1, MOTION_STEPS, 2), 3.0), score=np.array([0.7, 0.6]), acc=ranked)
+    assert 0.0 < ranked.result()["car"]["MR"] < 0.5
     twice = acc.result(np.array([1, 1]))["car"]
     assert twice["MR"] == 1.0 and twice["num_gt"] == 4 and twice["EPA"] == 0.0
     assert acc.result([0])["car"]["MR"] == 0.0

@@ -24,7 +24,7 @@ from sparseworld.runtime.frames import AgentSet
 from sparseworld.runtime.predictions import decode_boxes
 from sparseworld.runtime.spec import AGENT_CLASSES
 
-from .matching import average_precision, greedy_match, pr_curve, ranked_confidence, tp_error
+from .matching import average_precision, greedy_match, pr_curve, tp_error
 from .store import FrameStore, ranked_by_class
 
 DETECTION_CLASSES = ("VEHICLE", "PEDESTRIAN", "CYCLIST", "TRAFFIC_CONE", "TRAFFIC_BARRIER")
@@ -108,7 +108,7 @@ class DetectionAccumulator:
         ranked, counts = ranked_by_class(DETECTION_CLASSES, npos_all, cls, score)
         out: dict = {**counts, "AP": {}, "class_errors": {}}
         for name, o, npos in ranked:
-            conf = ranked_confidence(score[o])
+            conf = score[o]
             out["AP"][name] = {str(th): average_precision(pr_curve(tp[o, k], conf, npos)[0])
                                for k, th in enumerate(DIST_THRESHOLDS)}
             is_tp = tp[o, k_tp]

@@ -17,6 +17,7 @@ import numpy as np
 from sparseworld.runtime.frames import MapSet
 from sparseworld.runtime.spec import MAP_CLASSES
 
+from .matching import tie_ends
 from .store import FrameStore, ranked_by_class
 
 CHAMFER_THRESHOLDS = (0.5, 1.0, 1.5)
@@ -45,11 +46,13 @@ def covered_match(dist: np.ndarray, score: np.ndarray, thresholds: np.ndarray) -
     return tp
 
 
-def area_ap(tp: np.ndarray, npos: int) -> float:
-    """Area under the precision envelope of ``tp`` sorted by descending score (mmdet 'area')."""
-    ctp = np.cumsum(tp)
+def area_ap(tp: np.ndarray, score: np.ndarray, npos: int) -> float:
+    """Area under the precision envelope of ``tp`` sorted by descending ``score`` (mmdet
+    'area'), tied scores one point of the curve (``matching`` docstring)."""
+    end = tie_ends(score)
+    ctp = np.cumsum(tp)[end]
     recall = ctp / npos
-    precision = ctp / np.maximum(np.arange(1, len(tp) + 1), np.finfo(float).eps)
+    precision = ctp / (end + 1)
     mrec = np.concatenate([[0.0], recall, [1.0]])
     mpre = np.maximum.accumulate(np.concatenate([[0.0], precision, [0.0]])[::-1])[::-1]
     step = np.flatnonzero(mrec[1:] != mrec[:-1])
@@ -79,7 +82,7 @@ class MapAccumulator:
         ranked, counts = ranked_by_class(MAP_CLASSES, npos_all, cls, score)
         out: dict = {**counts, "AP": {}}
         for name, o, npos in ranked:
-            per = {str(th): area_ap(tp[o, k], npos) for k, th in enumerate(CHAMFER_THRESHOLDS)}
+            per = {str(th): area_ap(tp[o, k], score[o], npos) for k, th in enumerate(CHAMFER_THRESHOLDS)}
             out["AP"][name] = {**per, "mean": float(np.mean(list(per.values())))}
         out["mAP"] = float(np.mean([ap["mean"] for ap in out["AP"].values()])) if out["AP"] else None
         return out

@@ -4,6 +4,16 @@ Follows ``nuscenes.eval.detection.algo`` (``accumulate``, ``calc_ap``, ``calc_tp
 ``nuscenes.eval.common.utils.cummean`` of the nuScenes devkit, which SparseDrive's motion
 evaluation reuses. Matching is per frame (a ground truth can only be taken within its own
 frame, so only the order of a frame's own predictions matters); curves are over all frames.
+
+Tied scores (the oracle and the reference predictors give every box score 1) are one
+operating point of the curves: precision, recall and the TP errors' running means are read
+after the whole run of predictions that share a score, as scikit-learn's precision-recall
+curve takes one threshold per distinct score. The devkit reads them prediction by
+prediction, in sort order, which among ties is only the order the frames were added in:
+read that way, constant velocity's NDS at 1.0 s on NGSIM val was 0.677 in the order added,
+0.603 reversed and 0.627-0.639 in two random orders (0.634 in every order as one point),
+and a bootstrap resample, which reorders the frames, scored it lower. With distinct scores
+both agree.
 """
 from __future__ import annotations
 
@@ -12,7 +22,6 @@ import numpy as np
 RECALL_POINTS = 101  # nuScenes DetectionMetricData.nelem
 MIN_RECALL = 0.1  # nuScenes detection_cvpr_2019: min_recall
 MIN_PRECISION = 0.1  # and min_precision
-TIE_STEP = 1e-9  # confidence step between tied predictions (see ranked_confidence)
 
 
 def greedy_match(dist: np.ndarray, accept: np.ndarray, score: np.ndarray) -> np.ndarray:
@@ -50,31 +59,26 @@ def cummean(x: np.ndarray) -> np.ndarray:
     return np.divide(total, count, out=np.zeros_like(total), where=count != 0)
 
 
-def ranked_confidence(score: np.ndarray) -> np.ndarray:
-    """Scores sorted in descending order, made strictly decreasing by TIE_STEP per rank.
-
-    The devkit reads the TP errors at confidence values; among tied scores (the oracle and
-    the reference predictors give every box score 1) that reads only the first match.
-    With this key the error at a recall is the running mean up to that recall, and with
-    distinct scores the result is the devkit's.
-    """
-    return score - TIE_STEP * np.arange(len(score))
+def tie_ends(score: np.ndarray) -> np.ndarray:
+    """The index of the last prediction of every run of equal scores in ``score`` (descending)."""
+    return np.flatnonzero(np.r_[score[1:] != score[:-1], len(score) > 0])
 
 
-def pr_curve(tp: np.ndarray, confidence: np.ndarray, npos: int) -> tuple[np.ndarray, np.ndarray]:
+def pr_curve(tp: np.ndarray, score: np.ndarray, npos: int) -> tuple[np.ndarray, np.ndarray]:
     """Precision and confidence at 101 recall points (nuScenes ``accumulate``).
 
-    ``tp [N]`` bool and ``confidence [N]`` (:func:`ranked_confidence`) of every prediction,
-    by descending score. No true positive gives zeros (``DetectionMetricData.no_predictions``).
+    ``tp [N]`` bool and ``score [N]`` of every prediction, by descending score; the curve's
+    points are the ends of runs of tied scores (module docstring). No true positive gives
+    zeros (``DetectionMetricData.no_predictions``).
     """
     if npos == 0 or not tp.any():
         return np.zeros(RECALL_POINTS), np.zeros(RECALL_POINTS)
-    ctp = np.cumsum(tp).astype(float)
-    cfp = np.cumsum(~tp).astype(float)
+    end = tie_ends(score)
+    ctp = np.cumsum(tp)[end].astype(float)
     recall_points = np.linspace(0.0, 1.0, RECALL_POINTS)
     rec = ctp / npos
-    precision = np.interp(recall_points, rec, ctp / (ctp + cfp), right=0)
-    return precision, np.interp(recall_points, rec, confidence, right=0)
+    precision = np.interp(recall_points, rec, ctp / (end + 1), right=0)
+    return precision, np.interp(recall_points, rec, score[end], right=0)
 
 
 def average_precision(precision: np.ndarray) -> float:
@@ -83,15 +87,18 @@ def average_precision(precision: np.ndarray) -> float:
     return float(np.clip(prec, 0.0, None).mean() / (1.0 - MIN_PRECISION))
 
 
-def tp_error(confidence: np.ndarray, tp_confidence: np.ndarray, errors: np.ndarray) -> float:
+def tp_error(confidence: np.ndarray, tp_score: np.ndarray, errors: np.ndarray) -> float:
     """nuScenes ``calc_tp`` of one error: its running mean over the true positives (by
-    descending score), read at the curve's confidences, averaged from 10% recall to the
-    highest recall reached; 1 when that is below 10%. NaN errors are left out (``cummean``).
+    descending score ``tp_score``; tied ones all take the mean at the end of their run), read
+    at the curve's confidences, averaged from 10% recall to the highest recall reached; 1 when
+    that is below 10%. NaN errors are left out (``cummean``).
     """
     first = round(100 * MIN_RECALL) + 1
     nonzero = np.flatnonzero(confidence)
     last = nonzero[-1] if len(nonzero) else 0
     if last < first:
         return 1.0
-    curve = np.interp(confidence[::-1], tp_confidence[::-1], cummean(errors)[::-1])[::-1]
+    end = tie_ends(tp_score)
+    running = cummean(errors)[end[np.searchsorted(end, np.arange(len(tp_score)))]]
+    curve = np.interp(confidence[::-1], tp_score[::-1], running[::-1])[::-1]
     return float(curve[first:last + 1].mean())

@@ -8,7 +8,8 @@ For a true positive, over the ground truth's valid future steps (12 x 0.5 s):
 minADE = min over modes of the mean displacement, minFDE = min over modes of the
 displacement at the last valid step, miss = (min over modes of the maximum displacement)
 > 2 m. Each is reported like a nuScenes TP error (running mean over the true positives
-read along the precision/recall curve, averaged from 10% recall to the highest reached).
+read along the precision/recall curve, averaged from 10% recall to the highest reached; tied
+scores, as on oracle inputs, one point of it: ``matching``).
 EPA (UniAD): a second matching in which a detection takes its nearest free ground truth
 only if it is within 2 m *and* its minFDE to it is below 2 m (a hit), then
 EPA = (hits - 0.5 x false positives of the first matching) / ground truths.
@@ -24,7 +25,7 @@ from sparseworld.runtime.frames import AgentSet
 from sparseworld.runtime.predictions import MotionForecast
 
 from .detection import centers, class_table, select_agents
-from .matching import greedy_match, pr_curve, ranked_confidence, tp_error
+from .matching import greedy_match, pr_curve, tp_error
 from .store import FrameStore
 
 MOTION_GROUPS = {"car": ("VEHICLE", "CYCLIST"), "pedestrian": ("PEDESTRIAN",)}
@@ -98,7 +99,7 @@ class MotionAccumulator:
                 continue
             sel = np.flatnonzero(cls == c)
             o = sel[np.argsort(-score[sel], kind="stable")]
-            conf = ranked_confidence(score[o])
+            conf = score[o]
             _, confidence = pr_curve(tp[o], conf, npos)
             row = {m: tp_error(confidence, conf[tp[o]], err[o[tp[o]], i]) for i, m in enumerate(MOTION_ERRORS)}
             row["EPA"] = float((hits[c] - EPA_FP_WEIGHT * fp[c]) / npos)
