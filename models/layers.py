@@ -152,7 +152,7 @@ def slot_attention(block: AttentionBlock, x: torch.Tensor, pos: torch.Tensor, se
     are made (they were most of the stages' peak memory). The token itself is always a valid
     key, so no row is fully masked (an empty cache included). The context is projected as
     ``[B*N*L, D]`` rows: on the 3-D view, torch.compile (inductor, frozen weights) made each
-    projection a ``bmm`` over the weight copied once per slot (README, Benchmarks).
+    projection a ``bmm`` over the weight copied once per slot (bench/README.md).
     """
     b, n, d = x.shape
     value, key, keep = context

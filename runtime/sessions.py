@@ -57,7 +57,7 @@ def session_options(threads: int | None = None, arena: str = "shared") -> ort.Se
     # fp32 kernels into slow denormal arithmetic
     opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     # each stage has its own intra-op pool; without this its threads keep spinning after a run
-    # and steal the cores from the next stage (figures: README, benchmark section)
+    # and steal the cores from the next stage (figures: README, the runtime)
     opts.add_session_config_entry("session.force_spinning_stop", "1")
     return opts
 

@@ -393,7 +393,7 @@ def test_forecast_mode_takes_the_least_likely_mode_of_known_agents():
 
 
 def test_slot_attention_projects_its_context_as_rows():
-    """Guard of the torch.compile fix (README, Benchmarks): the context's key and value
+    """Guard of the torch.compile fix (bench/README.md): the context's key and value
     projections take ``[B*N*L, D]`` rows; on the ``[B*N, L, D]`` view inductor (frozen weights)
     made each a ``bmm`` over the weight copied once per slot."""
     from sparseworld.models.layers import AttentionBlock, slot_attention, slot_context
