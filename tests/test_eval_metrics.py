@@ -228,6 +228,9 @@ def test_paired_bootstrap_interval():
     assert 0.0 < low < 0.25 < high and high - low == pytest.approx(2 * 1.96 * np.sqrt(0.25 * 0.75 / 40), rel=0.3)
     # a statistic every resample moves the same way (here: the share of distinct frames) has no interval
     assert paired_interval(30, lambda idx: len(np.unique(idx)) / 30) is None
+    # nor one that all but a resample or two move the same way: the bias correction would put both
+    # ends among the outermost resamples, an "interval" [1.65, 1.67] that does not hold the difference, 0
+    assert paired_interval(15, lambda idx: len(np.unique(idx)) / 15 - 1 + 2.0 * (idx[:2] == 0).all()) is None
     # undefined where the resample lacks frames 0-2 (about 4% of the resamples): those are left out
     d = np.r_[np.ones(10), np.zeros(30)]
     some = paired_interval(len(d), lambda idx: d[idx].mean() if np.isin([0, 1, 2], idx).any() else None)

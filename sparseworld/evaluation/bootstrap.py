@@ -9,7 +9,9 @@ the TP-error miss rate read ranked detections along a precision-recall curve), a
 resampled values are biased (a resample holds about 63% of the frames, some twice), so the
 interval is the bias-corrected and accelerated one (BCa, Efron 1987; acceleration from the
 leave-one-frame-out jackknife). Where every resample falls on one side of the full-sample
-difference there is no such interval, and none is reported. A resample on which the
+difference there is no such interval, and none is reported; nor where the interval would not
+hold the full-sample difference itself (nearly every resample on one side: the bias
+correction then puts both ends among the outermost resamples). A resample on which the
 difference has no value (a class absent from the frames drawn) is left out; where more than
 ``1 - MIN_DEFINED`` of them are, no interval is reported either, as it would describe only
 the resamples that hold the class. An interval that holds 0 means the evaluation cannot tell
@@ -47,8 +49,8 @@ def difference_of(ours: Scored, theirs: Scored, read: Callable[[Any], float | No
 def paired_interval(frames: int, difference: Callable[[np.ndarray], float | None],
                     draws: int = DRAWS) -> list[float] | None:
     """BCa ``[low, high]`` of ``difference(frame indices)``; None without frames, without a value
-    on all frames, with a value on fewer than ``MIN_DEFINED`` of the resamples, or when the
-    resamples do not straddle it."""
+    on all frames, with a value on fewer than ``MIN_DEFINED`` of the resamples, when the
+    resamples do not straddle it, or when the interval does not hold it."""
     if frames == 0 or (full := difference(np.arange(frames))) is None:
         return None
     rng = np.random.default_rng(SEED)
@@ -70,4 +72,6 @@ def paired_interval(frames: int, difference: Callable[[np.ndarray], float | None
     quantiles = [normal.cdf(z0 + (z0 + z) / (1 - accel * (z0 + z)))
                  for z in (normal.inv_cdf((1 - LEVEL) / 2), normal.inv_cdf((1 + LEVEL) / 2))]
     low, high = np.quantile(values, quantiles)
+    if not low <= full <= high:
+        return None  # the bias correction broke down (nearly every resample on one side)
     return [float(low), float(high)]
