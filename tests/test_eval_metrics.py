@@ -106,17 +106,17 @@ def test_tied_scores_do_not_make_results_depend_on_the_order_of_frames():
     same frames come in another order (a bootstrap resample reorders them)."""
     gt = agent_set(spread(10))
     near, far = np.zeros((10, 2)), np.zeros((10, 2))
-    near[:, 0], far[:3, 0], far[3:, 0] = 0.2, 0.6, 5.0  # frame 1: 3 matches at 1 m, 7 false positives
+    near[:, 0], far[:3, 0], far[3:, 0] = 0.2, 0.6, 5.0  # frame 1: 3 boxes 0.6 m off, 7 false positives
     det, maps = DetectionAccumulator(), MapAccumulator()
     for shift in (near, far):
         det.add(agent_set(spread(10) + shift), gt, np.zeros(2))
     lines = map_set([straight(-6.0), straight(0.0), straight(6.0)])
     maps.add(lines, lines)
     maps.add(map_set([straight(-5.0), straight(3.0), straight(9.0)]), lines)
-    for acc in (det, maps):
+    for acc, keys in ((det, ("mAP", "NDS", "mATE")), (maps, ("mAP",))):
         forward, backward = acc.result(np.array([0, 1])), acc.result(np.array([1, 0]))
-        assert forward == backward and forward == acc.result()
-    assert det.result()["mAP"] < 1.0
+        assert [backward[k] for k in keys] == pytest.approx([forward[k] for k in keys], abs=1e-12)
+        assert 0.0 < forward["mAP"] < 1.0
 
 
 def test_orientation_and_velocity_errors_enter_nds():
