@@ -17,7 +17,7 @@ import numpy as np
 from sparseworld.runtime.frames import MapSet
 from sparseworld.runtime.spec import MAP_CLASSES
 
-from .matching import tie_ends
+from .matching import curve_points
 from .store import FrameStore, ranked_by_class
 
 CHAMFER_THRESHOLDS = (0.5, 1.0, 1.5)
@@ -48,11 +48,8 @@ def covered_match(dist: np.ndarray, score: np.ndarray, thresholds: np.ndarray) -
 
 def area_ap(tp: np.ndarray, score: np.ndarray, npos: int) -> float:
     """Area under the precision envelope of ``tp`` sorted by descending ``score`` (mmdet
-    'area'), tied scores one point of the curve (``matching`` docstring)."""
-    end = tie_ends(score)
-    ctp = np.cumsum(tp)[end]
-    recall = ctp / npos
-    precision = ctp / (end + 1)
+    'area'), read at ``matching.curve_points``."""
+    recall, precision, _ = curve_points(tp, score, npos)
     mrec = np.concatenate([[0.0], recall, [1.0]])
     mpre = np.maximum.accumulate(np.concatenate([[0.0], precision, [0.0]])[::-1])[::-1]
     step = np.flatnonzero(mrec[1:] != mrec[:-1])

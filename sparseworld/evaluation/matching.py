@@ -10,10 +10,9 @@ operating point of the curves: precision, recall and the TP errors' running mean
 after the whole run of predictions that share a score, as scikit-learn's precision-recall
 curve takes one threshold per distinct score. The devkit reads them prediction by
 prediction, in sort order, which among ties is only the order the frames were added in:
-read that way, constant velocity's NDS at 1.0 s on NGSIM val was 0.677 in the order added,
-0.603 reversed and 0.627-0.639 in two random orders (0.634 in every order as one point),
-and a bootstrap resample, which reorders the frames, scored it lower. With distinct scores
-both agree.
+read that way, constant velocity's NDS at 1.0 s on NGSIM val was 0.677 (0.634 as one point,
+in any order), and a bootstrap resample, which reorders the frames, scored it lower. With
+distinct scores both agree.
 """
 from __future__ import annotations
 
@@ -64,21 +63,25 @@ def tie_ends(score: np.ndarray) -> np.ndarray:
     return np.flatnonzero(np.r_[score[1:] != score[:-1], len(score) > 0])
 
 
+def curve_points(tp: np.ndarray, score: np.ndarray, npos: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Recall and precision after each run of tied scores (the curves' points, module
+    docstring) and the index ending each run, of ``tp [N]`` bool by descending ``score [N]``."""
+    end = tie_ends(score)
+    ctp = np.cumsum(tp)[end].astype(float)
+    return ctp / npos, ctp / (end + 1), end
+
+
 def pr_curve(tp: np.ndarray, score: np.ndarray, npos: int) -> tuple[np.ndarray, np.ndarray]:
     """Precision and confidence at 101 recall points (nuScenes ``accumulate``).
 
-    ``tp [N]`` bool and ``score [N]`` of every prediction, by descending score; the curve's
-    points are the ends of runs of tied scores (module docstring). No true positive gives
-    zeros (``DetectionMetricData.no_predictions``).
+    ``tp [N]`` bool and ``score [N]`` of every prediction, by descending score, read at
+    :func:`curve_points`. No true positive gives zeros (``DetectionMetricData.no_predictions``).
     """
     if npos == 0 or not tp.any():
         return np.zeros(RECALL_POINTS), np.zeros(RECALL_POINTS)
-    end = tie_ends(score)
-    ctp = np.cumsum(tp)[end].astype(float)
+    rec, prec, end = curve_points(tp, score, npos)
     recall_points = np.linspace(0.0, 1.0, RECALL_POINTS)
-    rec = ctp / npos
-    precision = np.interp(recall_points, rec, ctp / (end + 1), right=0)
-    return precision, np.interp(recall_points, rec, score[end], right=0)
+    return np.interp(recall_points, rec, prec, right=0), np.interp(recall_points, rec, score[end], right=0)
 
 
 def average_precision(precision: np.ndarray) -> float:
